@@ -1,0 +1,1 @@
+"""The paper's mathematics as pure Python (numpy, casadi); never imports rclpy."""

@@ -1,0 +1,119 @@
+"""Spherical image features and de-rotation (paper eqs. 13-20).
+
+Frames are FRD (x forward, y right, z down). A unit bearing ``p`` maps to the features
+``sigma = acos(p_z)`` in [0, pi] (colatitude from +z, so an object above the horizon has
+``sigma > pi/2``) and ``gamma = atan2(p_y, p_x)`` in [-pi, pi] (azimuth from +x towards +y).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from spiral_avoid.core.errors import InvalidInputError
+
+Vec3 = NDArray[np.float64]
+Mat3 = NDArray[np.float64]
+
+MIN_BEARING_NORM = 1e-9
+
+
+@dataclass(frozen=True)
+class Features:
+    """Spherical image features: colatitude ``sigma`` [0, pi] and azimuth ``gamma`` [-pi, pi], rad."""
+
+    sigma: float
+    gamma: float
+
+
+def _finite_vector(v: ArrayLike, name: str) -> Vec3:
+    arr = np.asarray(v, dtype=float).reshape(-1)
+    if arr.shape != (3,):
+        raise InvalidInputError(f"{name} must have 3 components, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{name} has a non-finite component: {arr.tolist()}")
+    return arr
+
+
+def _finite_angle(value: float, name: str) -> float:
+    if not math.isfinite(value):
+        raise InvalidInputError(f"{name} must be finite, got {value!r}")
+    return float(value)
+
+
+def unit_to_features(p: ArrayLike) -> Features:
+    """Features of a bearing vector (any non-zero length; FRD)."""
+    v = _finite_vector(p, "bearing")
+    n = float(np.linalg.norm(v))
+    if n < MIN_BEARING_NORM:
+        raise InvalidInputError(f"bearing has zero length ({n:.3g})")
+    v = v / n
+    sigma = math.acos(max(-1.0, min(1.0, float(v[2]))))
+    gamma = math.atan2(float(v[1]), float(v[0]))
+    return Features(sigma, gamma)
+
+
+def features_to_unit(sigma: float, gamma: float) -> Vec3:
+    """Unit bearing of features (eq. 13 with r = 1), FRD."""
+    _finite_angle(sigma, "sigma")
+    _finite_angle(gamma, "gamma")
+    s = math.sin(sigma)
+    return np.array([s * math.cos(gamma), s * math.sin(gamma), math.cos(sigma)])
+
+
+def rot_roll(phi: float) -> Mat3:
+    """R(phi): rotation about body x by roll ``phi`` (rad), body -> level-pitched frame."""
+    c, s = math.cos(phi), math.sin(phi)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_pitch(theta: float) -> Mat3:
+    """R(theta): rotation about y by pitch ``theta`` (rad)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_yaw(psi: float) -> Mat3:
+    """R(psi): rotation about z by yaw ``psi`` (rad)."""
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def derotation_matrix(roll: float, pitch: float) -> Mat3:
+    """oR_c = R(theta) R(phi) of eq. (19): camera/body frame -> level, yaw-aligned frame."""
+    _finite_angle(roll, "roll")
+    _finite_angle(pitch, "pitch")
+    return rot_pitch(pitch) @ rot_roll(roll)
+
+
+def derotate_bearing(
+    bearing_cam: ArrayLike,
+    roll: float,
+    pitch: float,
+    *,
+    mount: Mat3 | None = None,
+) -> Features:
+    """De-rotated features of a camera-frame bearing (eqs. 16-19).
+
+    ``mount`` is the camera mounting rotation (camera -> body, FRD); identity when omitted. The
+    bearing is first expressed in the body frame, then levelled with the measured roll and pitch.
+    Raises :class:`InvalidInputError` for NaN/inf or zero-length bearings and NaN attitude.
+    """
+    v = _finite_vector(bearing_cam, "bearing")
+    if mount is not None:
+        m = np.asarray(mount, dtype=float)
+        if m.shape != (3, 3) or not np.all(np.isfinite(m)):
+            raise InvalidInputError("mount must be a finite 3x3 rotation matrix")
+        v = m @ v
+    return unit_to_features(derotation_matrix(roll, pitch) @ v)
+
+
+def rotate_into_camera(p_level: ArrayLike, roll: float, pitch: float, *, mount: Mat3 | None = None) -> Vec3:
+    """Inverse of :func:`derotate_bearing`: a level-frame vector expressed in the camera frame."""
+    v = derotation_matrix(roll, pitch).T @ _finite_vector(p_level, "vector")
+    if mount is not None:
+        v = np.asarray(mount, dtype=float).T @ v
+    return np.asarray(v, dtype=float)

@@ -1,0 +1,214 @@
+"""Parameter schema and loader for ``params/*.yaml`` (ROS 2 ``node: ros__parameters:`` layout).
+
+The YAML files hold the values; this module holds what each key means: its type, its valid range,
+its unit and whether it may change in flight. Nodes turn the same specs into ROS parameter
+descriptors, and the in-process simulator and campaign read the same files through
+:func:`load_params`, so the graph and the campaign cannot disagree.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from spiral_avoid.core.errors import ParameterError
+
+ParamValue = bool | int | float | str | list[float]
+
+WILDCARD = "/**"
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: type (``float``, ``int``, ``bool``, ``str`` or ``float_list``), range, unit."""
+
+    kind: str
+    lo: float | None = None
+    hi: float | None = None
+    unit: str = ""
+    doc: str = ""
+    read_only: bool = True
+    length: int | None = None
+
+
+def _f(lo: float | None, hi: float | None, unit: str, doc: str, *, read_only: bool = True) -> ParamSpec:
+    return ParamSpec("float", lo, hi, unit, doc, read_only)
+
+
+COMMON: dict[str, ParamSpec] = {
+    "control_period_s": _f(1e-3, 1.0, "s", "T_s, VPC and supervisor period"),
+    "image_period_s": _f(1e-3, 10.0, "s", "T_i, camera frame period"),
+    "forward_speed_mps": _f(0.0, 50.0, "m/s", "v, forward speed held by the velocity loop"),
+    "mass_kg": _f(0.01, 100.0, "kg", "vehicle mass used by the VPC model and the simulator"),
+    "gravity_mps2": _f(0.0, 20.0, "m/s^2", "g"),
+    "yaw_rate_lag_per_s": _f(0.01, 100.0, "1/s", "first-order yaw-rate lag of eq. (23)"),
+}
+
+SCHEMA: dict[str, dict[str, ParamSpec]] = {
+    "feature_ingest": {
+        "feature_noise_std_rad": _f(1e-6, 1.0, "rad", "feature measurement noise std"),
+        "rate_process_noise": _f(1e-9, 100.0, "rad^2/s^3", "rate filter white-acceleration PSD"),
+        "max_frame_gap_s": _f(0.0, 60.0, "s", "gap after which the rate filter restarts"),
+        "min_frames_for_rate": ParamSpec("int", 2, 100, "frames", "frames before rates are trusted"),
+    },
+    "avoidance_decision": {
+        "feature_bound_rad": _f(0.0, 1.0, "rad", "vs_s, expected feature uncertainty"),
+        "rate_bound_radps": _f(0.0, 1.0, "rad/s", "vs_sdot, expected feature-rate uncertainty"),
+        "sigma_offset_rad": _f(0.0, math.pi / 2, "rad", "sigma_o*, Algorithm 1 offset"),
+        "head_on_half_angle_rad": _f(0.0, math.pi / 2, "rad", "|gamma| counted as head-on"),
+    },
+    "vpc_controller": {
+        "horizon": ParamSpec("int", 1, 100, "steps", "N, prediction horizon"),
+        "q_weights": ParamSpec("float_list", 0.0, 1e6, "", "diag(Q)", True, 2),
+        "r_weights": ParamSpec("float_list", 0.0, 1e6, "", "diag(R)", True, 2),
+        "p_weights": ParamSpec("float_list", 0.0, 1e6, "", "diag(P)", True, 2),
+        "reference_range_m": _f(0.01, 1e4, "m", "r*, fixed range in the VPC model"),
+        "thrust_min_n": _f(0.0, 1e3, "N", "F lower bound"),
+        "thrust_max_n": _f(0.0, 1e3, "N", "F upper bound"),
+        "yaw_rate_cmd_max_radps": _f(0.0, 10.0, "rad/s", "|Omega| bound"),
+        "sigma_min_rad": _f(0.0, math.pi, "rad", "sigma lower bound"),
+        "sigma_max_rad": _f(0.0, math.pi, "rad", "sigma upper bound"),
+        "vertical_speed_max_mps": _f(0.0, 100.0, "m/s", "|z_dot| bound"),
+        "heading_max_rad": _f(0.0, 100.0, "rad", "|psi| bound"),
+        "yaw_rate_max_radps": _f(0.0, 10.0, "rad/s", "|omega| bound"),
+        "max_sqp_iterations": ParamSpec("int", 1, 1000, "", "SQP iteration cap per solve"),
+    },
+    "resolution_supervisor": {
+        "lambda": _f(0.0, 1e6, "", "heading weight of eq. (32)"),
+        "epsilon": _f(0.0, 1e6, "", "stopping threshold on J_psi*"),
+        "vertical_rate_gain_per_s": _f(0.0, 100.0, "1/s", "regular-control vertical-rate gain"),
+    },
+}
+
+DEFAULT_PARAMS_DIR = Path(__file__).resolve().parents[2] / "params"
+
+
+def params_dir() -> Path:
+    """Directory of the default parameter files: the source tree's, else the installed share."""
+    if DEFAULT_PARAMS_DIR.is_dir():
+        return DEFAULT_PARAMS_DIR
+    try:  # installed with colcon: share/spiral_avoid/params
+        from ament_index_python.packages import get_package_share_directory
+
+        return Path(get_package_share_directory("spiral_avoid")) / "params"
+    except Exception as exc:  # noqa: BLE001 - any failure means "not installed"
+        raise ParameterError(f"cannot find the params directory (looked in {DEFAULT_PARAMS_DIR})") from exc
+
+
+def spec_for(node: str, key: str, schema: Mapping[str, Mapping[str, ParamSpec]] | None = None) -> ParamSpec | None:
+    """The spec of ``key`` for ``node`` (node-specific first, then the common keys)."""
+    table = (schema or SCHEMA).get(node, {})
+    return table.get(key) or COMMON.get(key)
+
+
+def validate_value(where: str, key: str, value: Any, spec: ParamSpec) -> ParamValue:
+    """Check one value against its spec; returns it converted, or raises naming ``where`` and ``key``."""
+    def bad(msg: str) -> ParameterError:
+        return ParameterError(f"{where}: parameter '{key}' {msg} (got {value!r})")
+
+    if spec.kind == "bool":
+        if not isinstance(value, bool):
+            raise bad("must be a bool")
+        return value
+    if spec.kind == "str":
+        if not isinstance(value, str):
+            raise bad("must be a string")
+        return value
+    if spec.kind == "float_list":
+        if not isinstance(value, list | tuple) or any(isinstance(v, bool) for v in value):
+            raise bad("must be a list of numbers")
+        try:
+            out = [float(v) for v in value]
+        except (TypeError, ValueError) as exc:
+            raise bad("must be a list of numbers") from exc
+        if spec.length is not None and len(out) != spec.length:
+            raise bad(f"must have {spec.length} elements")
+        for v in out:
+            _check_range(bad, v, spec)
+        return out
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise bad(f"must be a{'n integer' if spec.kind == 'int' else ' number'}")
+    if spec.kind == "int":
+        if isinstance(value, float) and not value.is_integer():
+            raise bad("must be an integer")
+        iv = int(value)
+        _check_range(bad, float(iv), spec)
+        return iv
+    fv = float(value)
+    _check_range(bad, fv, spec)
+    return fv
+
+
+def _check_range(bad: Any, v: float, spec: ParamSpec) -> None:
+    if not math.isfinite(v):
+        raise bad("must be finite")
+    if spec.lo is not None and v < spec.lo:
+        raise bad(f"must be >= {spec.lo:g} {spec.unit}".rstrip())
+    if spec.hi is not None and v > spec.hi:
+        raise bad(f"must be <= {spec.hi:g} {spec.unit}".rstrip())
+
+
+def load_params(
+    paths: Iterable[Path | str] | None = None,
+    *,
+    schema: Mapping[str, Mapping[str, ParamSpec]] | None = None,
+    overrides: Mapping[str, Mapping[str, Any]] | None = None,
+) -> dict[str, dict[str, ParamValue]]:
+    """Load and validate parameter files; returns ``{node: {key: value}}`` with ``/**`` merged in.
+
+    Every key must be known to the schema and every schema key must be given: an unknown key, a
+    missing key, a wrong type or an out-of-range value raises :class:`ParameterError` naming the
+    file, the node and the key. ``overrides`` (``{node: {key: value}}``) are applied last.
+    """
+    table = schema or SCHEMA
+    files = [Path(p) for p in paths] if paths is not None else sorted(params_dir().glob("*.yaml"))
+    if not files:
+        raise ParameterError("no parameter files given")
+    common: dict[str, ParamValue] = {}
+    nodes: dict[str, dict[str, ParamValue]] = {}
+    for path in files:
+        try:
+            doc = yaml.safe_load(path.read_text())
+        except OSError as exc:
+            raise ParameterError(f"{path}: cannot read parameter file ({exc.strerror})") from exc
+        except yaml.YAMLError as exc:
+            raise ParameterError(f"{path}: not valid YAML ({exc})") from exc
+        if doc is None:
+            continue
+        if not isinstance(doc, dict):
+            raise ParameterError(f"{path}: top level must be a mapping of node names")
+        for node, body in doc.items():
+            if not isinstance(body, dict) or set(body) != {"ros__parameters"}:
+                raise ParameterError(f"{path}: node '{node}' must hold exactly 'ros__parameters'")
+            values = body["ros__parameters"] or {}
+            if not isinstance(values, dict):
+                raise ParameterError(f"{path}: '{node}.ros__parameters' must be a mapping")
+            if node != WILDCARD and node not in table:
+                raise ParameterError(f"{path}: unknown node '{node}' (known: {', '.join(sorted(table))})")
+            target = common if node == WILDCARD else nodes.setdefault(node, {})
+            for key, value in values.items():
+                spec = COMMON.get(key) if node == WILDCARD else spec_for(node, key, table)
+                if spec is None:
+                    raise ParameterError(f"{path}: unknown parameter '{key}' for node '{node}'")
+                target[key] = validate_value(f"{path}: {node}", key, value, spec)
+    for node, extra in (overrides or {}).items():
+        if node not in table:
+            raise ParameterError(f"override: unknown node '{node}'")
+        for key, value in extra.items():
+            spec = spec_for(node, key, table)
+            if spec is None:
+                raise ParameterError(f"override: unknown parameter '{key}' for node '{node}'")
+            nodes.setdefault(node, {})[key] = validate_value(f"override: {node}", key, value, spec)
+    result: dict[str, dict[str, ParamValue]] = {}
+    for node, specs in table.items():
+        merged = {**common, **nodes.get(node, {})}
+        missing = sorted((set(specs) | set(COMMON)) - set(merged))
+        if missing:
+            raise ParameterError(f"node '{node}': missing parameter(s) {', '.join(missing)}")
+        result[node] = merged
+    return result
