@@ -11,7 +11,9 @@ TWO_PI = 2.0 * math.pi
 
 
 def wrap(angle: float) -> float:
-    """Wrap an angle to [-pi, pi), rad."""
+    """Wrap an angle to [-pi, pi), rad; angles already in range are returned unchanged (exactly)."""
+    if -math.pi <= angle < math.pi:
+        return angle
     return (angle + math.pi) % TWO_PI - math.pi
 
 

@@ -96,7 +96,7 @@ def params_dir() -> Path:
         from ament_index_python.packages import get_package_share_directory
 
         return Path(get_package_share_directory("spiral_avoid")) / "params"
-    except Exception as exc:  # noqa: BLE001 - any failure means "not installed"
+    except Exception as exc:  # any failure means "not installed"
         raise ParameterError(f"cannot find the params directory (looked in {DEFAULT_PARAMS_DIR})") from exc
 
 
@@ -108,6 +108,7 @@ def spec_for(node: str, key: str, schema: Mapping[str, Mapping[str, ParamSpec]] 
 
 def validate_value(where: str, key: str, value: Any, spec: ParamSpec) -> ParamValue:
     """Check one value against its spec; returns it converted, or raises naming ``where`` and ``key``."""
+
     def bad(msg: str) -> ParameterError:
         return ParameterError(f"{where}: parameter '{key}' {msg} (got {value!r})")
 

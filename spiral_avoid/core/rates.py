@@ -1,0 +1,160 @@
+"""Feature-rate estimation from image-rate features (a small Kalman filter on wrapped angles).
+
+Each feature (sigma, gamma) has its own constant-rate Kalman filter with state [angle, rate].
+Innovations use the wrapped difference, so gamma crossing +-pi does not produce a rate spike;
+sigma is kept in [0, pi]. Frames may be missing: the filter predicts over the real elapsed
+time, and a gap longer than ``max_gap_s`` restarts it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from spiral_avoid.core.angles import angle_diff, wrap
+from spiral_avoid.core.errors import InvalidInputError
+
+INITIAL_RATE_STD = 1.0  # rad/s, prior on the rate at (re)start
+
+
+@dataclass(frozen=True)
+class RateFilterConfig:
+    """Noise model: measurement std (rad), white-acceleration PSD (rad^2/s^3), gap and warm-up."""
+
+    measurement_std_rad: float = 0.04
+    process_noise: float = 0.05
+    max_gap_s: float = 1.0
+    min_frames: int = 5
+
+    @classmethod
+    def from_params(cls, p: Mapping[str, Any]) -> RateFilterConfig:
+        """From ``load_params()["feature_ingest"]``."""
+        return cls(
+            measurement_std_rad=float(p["feature_noise_std_rad"]),
+            process_noise=float(p["rate_process_noise"]),
+            max_gap_s=float(p["max_frame_gap_s"]),
+            min_frames=int(p["min_frames_for_rate"]),
+        )
+
+
+@dataclass(frozen=True)
+class FeatureEstimate:
+    """Filtered features (rad) and rates (rad/s) at time ``t`` (s); ``ready`` once warmed up."""
+
+    t: float
+    sigma: float
+    gamma: float
+    sigma_dot: float
+    gamma_dot: float
+    ready: bool
+    frames: int
+
+
+class _AngleKF:
+    """Constant-rate Kalman filter for one angle; ``wrapped`` selects circle-minus innovations."""
+
+    def __init__(self, wrapped: bool, r: float, q: float) -> None:
+        self.wrapped = wrapped
+        self.r = r
+        self.q = q
+        self.x = 0.0
+        self.v = 0.0
+        self.p00 = self.p01 = self.p11 = 0.0
+
+    def start(self, z: float) -> None:
+        self.x, self.v = z, 0.0
+        self.p00, self.p01, self.p11 = self.r, 0.0, INITIAL_RATE_STD**2
+
+    def predict(self, dt: float) -> None:
+        q = self.q
+        self.x += self.v * dt
+        if self.wrapped:
+            self.x = wrap(self.x)
+        p00 = self.p00 + dt * (2.0 * self.p01 + dt * self.p11) + q * dt**3 / 3.0
+        p01 = self.p01 + dt * self.p11 + q * dt**2 / 2.0
+        self.p00, self.p01, self.p11 = p00, p01, self.p11 + q * dt
+
+    def update(self, z: float) -> None:
+        innov = angle_diff(z, self.x) if self.wrapped else z - self.x
+        s = self.p00 + self.r
+        k0, k1 = self.p00 / s, self.p01 / s
+        self.x += k0 * innov
+        self.v += k1 * innov
+        if self.wrapped:
+            self.x = wrap(self.x)
+        p00, p01, p11 = self.p00, self.p01, self.p11
+        self.p00 = (1.0 - k0) * p00
+        self.p01 = (1.0 - k0) * p01
+        self.p11 = p11 - k1 * p01
+
+    def peek(self, dt: float) -> tuple[float, float]:
+        x = self.x + self.v * dt
+        return (wrap(x) if self.wrapped else x), self.v
+
+
+class FeatureRateFilter:
+    """Filters de-rotated features arriving at the image rate; call :meth:`update` per frame."""
+
+    def __init__(self, cfg: RateFilterConfig | None = None) -> None:
+        self.cfg = cfg or RateFilterConfig()
+        r = self.cfg.measurement_std_rad**2
+        self._sigma = _AngleKF(False, r, self.cfg.process_noise)
+        self._gamma = _AngleKF(True, r, self.cfg.process_noise)
+        self._t: float | None = None
+        self._frames = 0
+        self.restarts = 0
+
+    @property
+    def frames(self) -> int:
+        """Frames fused since the last (re)start."""
+        return self._frames
+
+    def reset(self) -> None:
+        """Forget everything; the next frame starts the filter again."""
+        self._t = None
+        self._frames = 0
+
+    def update(self, t: float, sigma: float, gamma: float) -> FeatureEstimate:
+        """Fuse one frame taken at ``t`` (s). Raises :class:`InvalidInputError` on NaN or time reversal."""
+        for name, v in (("t", t), ("sigma", sigma), ("gamma", gamma)):
+            if not math.isfinite(v):
+                raise InvalidInputError(f"feature frame has non-finite {name}: {v!r}")
+        if not 0.0 <= sigma <= math.pi:
+            raise InvalidInputError(f"sigma must lie in [0, pi], got {sigma!r}")
+        gamma = wrap(gamma)
+        if self._t is not None and t < self._t:
+            raise InvalidInputError(f"frame time {t:.6f} s is before the previous frame {self._t:.6f} s")
+        if self._t is None or t - self._t > self.cfg.max_gap_s:
+            if self._t is not None:
+                self.restarts += 1
+            self._sigma.start(sigma)
+            self._gamma.start(gamma)
+            self._frames = 1
+        else:
+            dt = t - self._t
+            for kf, z in ((self._sigma, sigma), (self._gamma, gamma)):
+                kf.predict(dt)
+                kf.update(z)
+            self._sigma.x = min(math.pi, max(0.0, self._sigma.x))
+            self._frames += 1
+        self._t = t
+        return self.estimate(t)
+
+    def estimate(self, t: float) -> FeatureEstimate:
+        """Estimate predicted to time ``t`` (s) without fusing; valid after the first frame."""
+        if self._t is None:
+            raise InvalidInputError("no feature frame received yet")
+        dt = max(0.0, t - self._t)
+        s, sd = self._sigma.peek(dt)
+        g, gd = self._gamma.peek(dt)
+        return FeatureEstimate(
+            t=t,
+            sigma=min(math.pi, max(0.0, s)),
+            gamma=g,
+            sigma_dot=sd,
+            gamma_dot=gd,
+            ready=self._frames >= self.cfg.min_frames and dt <= self.cfg.max_gap_s,
+            frames=self._frames,
+        )

@@ -1,0 +1,150 @@
+"""Resolution supervisor: J_psi* (eqs. 32-33) and the regular/avoidance/regular switch (34-36).
+
+``J_psi* = J_s* + lambda * sum_{j=k}^{N_p} (psi_j (-) psi_kd) L (psi_j (-) psi_kd)`` with
+``L = max Q_mn``, computed outside the controller from the VPC's predicted headings. Regular
+control holds heading and altitude: yaw-rate command zero and thrust regulating the vertical rate
+to zero, ``F = m (g + k z_dot)`` clamped to the thrust bounds (z_dot > 0 is descending, NED).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from spiral_avoid.core.angles import wrap_array
+from spiral_avoid.core.errors import InvalidInputError
+
+
+class Mode(StrEnum):
+    """Supervisor mode: before k_d, between k_d and k_s, after k_s."""
+
+    REGULAR = "regular"
+    AVOIDING = "avoiding"
+    RESOLVED = "resolved"
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """lambda and epsilon of eqs. (32)-(35), L = max Q, and the regular-control law's constants."""
+
+    lam: float = 0.1
+    epsilon: float = 0.15
+    heading_weight: float = 1.0
+    mass_kg: float = 0.66
+    gravity_mps2: float = 9.81
+    vertical_rate_gain_per_s: float = 2.0
+    thrust_min_n: float = 6.0
+    thrust_max_n: float = 7.0
+
+    @classmethod
+    def from_params(cls, sup: Mapping[str, Any], vpc: Mapping[str, Any]) -> SupervisorConfig:
+        """From ``load_params()["resolution_supervisor"]`` and ``["vpc_controller"]`` (Q, bounds)."""
+        return cls(
+            lam=float(sup["lambda"]),
+            epsilon=float(sup["epsilon"]),
+            heading_weight=float(max(vpc["q_weights"])),
+            mass_kg=float(sup["mass_kg"]),
+            gravity_mps2=float(sup["gravity_mps2"]),
+            vertical_rate_gain_per_s=float(sup["vertical_rate_gain_per_s"]),
+            thrust_min_n=float(vpc["thrust_min_n"]),
+            thrust_max_n=float(vpc["thrust_max_n"]),
+        )
+
+
+def j_psi(j_s: float, predicted_headings: ArrayLike, psi_kd: float, *, lam: float, heading_weight: float) -> float:
+    """J_psi* of eq. (32): ``J_s*`` plus the heading term over the predicted headings (rad)."""
+    psi = np.asarray(predicted_headings, dtype=float).reshape(-1)
+    if not (math.isfinite(j_s) and math.isfinite(psi_kd)) or psi.size == 0 or not np.all(np.isfinite(psi)):
+        raise InvalidInputError("J_psi needs a finite J_s*, finite psi_kd and finite predicted headings")
+    e = wrap_array(psi - psi_kd)
+    return float(j_s + lam * heading_weight * float(np.dot(e, e)))
+
+
+def regular_control(z_dot: float, cfg: SupervisorConfig) -> tuple[float, float]:
+    """Regular control (thrust N, yaw-rate command rad/s): hold altitude and heading."""
+    zd = z_dot if math.isfinite(z_dot) else 0.0
+    thrust = cfg.mass_kg * (cfg.gravity_mps2 + cfg.vertical_rate_gain_per_s * zd)
+    return min(cfg.thrust_max_n, max(cfg.thrust_min_n, thrust)), 0.0
+
+
+@dataclass(frozen=True)
+class SupervisorOutput:
+    """One supervisor step: mode, J_psi* (NaN before k_d or when unavailable) and the setpoint."""
+
+    k: int
+    mode: Mode
+    j_psi: float
+    thrust_n: float
+    yaw_rate_cmd_radps: float
+    switched: bool
+    note: str = ""
+
+
+class ResolutionSupervisor:
+    """Implements (34)-(36): regular for k < k_d, avoidance while J_psi* > eps, regular from k_s.
+
+    ``k_d`` is set by :meth:`detect` (first detection, with the heading ``psi_kd``); ``k_s`` is the
+    first step after ``k_d`` with ``J_psi* <= epsilon``. Once resolved it never switches back.
+    """
+
+    def __init__(self, cfg: SupervisorConfig | None = None) -> None:
+        self.cfg = cfg or SupervisorConfig()
+        self.mode = Mode.REGULAR
+        self.k_d: int | None = None
+        self.k_s: int | None = None
+        self.psi_kd: float | None = None
+        self.min_j_psi = math.inf
+
+    def detect(self, k: int, psi_kd: float) -> None:
+        """First detection at step ``k`` with heading ``psi_kd`` (rad); later calls are ignored."""
+        if not math.isfinite(psi_kd):
+            raise InvalidInputError(f"psi_kd must be finite, got {psi_kd!r}")
+        if self.k_d is None:
+            self.k_d = k
+            self.psi_kd = float(psi_kd)
+            self.mode = Mode.AVOIDING
+
+    def step(
+        self,
+        k: int,
+        z_dot: float,
+        *,
+        j_s: float | None = None,
+        predicted_headings: Sequence[float] | ArrayLike | None = None,
+        vpc_u: tuple[float, float] | None = None,
+        vpc_ok: bool = True,
+    ) -> SupervisorOutput:
+        """Advance to step ``k``; returns the active setpoint.
+
+        While avoiding, ``j_s``, ``predicted_headings`` and ``vpc_u`` come from the VPC. If they are
+        missing, non-finite or ``vpc_ok`` is false (stale or failed controller), the setpoint
+        falls back to regular control for this step and the note says why; the mode is kept.
+        """
+        reg = regular_control(z_dot, self.cfg)
+        if self.mode is not Mode.AVOIDING or self.psi_kd is None:
+            return SupervisorOutput(k, self.mode, math.nan, reg[0], reg[1], False)
+        if j_s is None or predicted_headings is None or vpc_u is None or not vpc_ok:
+            return SupervisorOutput(
+                k, self.mode, math.nan, reg[0], reg[1], False, "controller output missing or stale: regular control"
+            )
+        try:
+            jp = j_psi(j_s, predicted_headings, self.psi_kd, lam=self.cfg.lam, heading_weight=self.cfg.heading_weight)
+        except InvalidInputError as exc:
+            return SupervisorOutput(k, self.mode, math.nan, reg[0], reg[1], False, str(exc))
+        if not all(math.isfinite(v) for v in vpc_u):
+            return SupervisorOutput(
+                k, self.mode, jp, reg[0], reg[1], False, "non-finite controller command: regular control"
+            )
+        self.min_j_psi = min(self.min_j_psi, jp)
+        assert self.k_d is not None
+        if k > self.k_d and jp <= self.cfg.epsilon:
+            self.k_s = k
+            self.mode = Mode.RESOLVED
+            return SupervisorOutput(k, self.mode, jp, reg[0], reg[1], True)
+        return SupervisorOutput(k, self.mode, jp, float(vpc_u[0]), float(vpc_u[1]), False)
