@@ -17,7 +17,7 @@ setup(
         (f"share/{PACKAGE}/msg_defs", glob("msg_defs/*.msg")),
     ],
     package_data={PACKAGE: ["py.typed"]},
-    install_requires=["setuptools", "numpy", "casadi", "pyyaml"],
+    install_requires=["setuptools"],
     zip_safe=True,
     maintainer="spiral_avoid maintainers",
     maintainer_email="maintainers@spiral-avoid.dev",

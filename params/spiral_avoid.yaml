@@ -47,3 +47,42 @@ resolution_supervisor:
     lambda: 0.1                    # eq. (32) heading weight
     epsilon: 0.15                  # stopping threshold on J_psi*
     vertical_rate_gain_per_s: 2.0  # open: regular control F = m (g + k z_dot), clamped to the thrust bounds
+
+# In-process / SITL-style simulator: the plant of section V.A, the camera and the encounter generator
+# (spiral_avoid.sim). The common /** keys (T_s, T_i, v, mass, g, yaw-rate lag) apply here too.
+quadrotor_sim:
+  ros__parameters:
+    # --- plant (spiral_avoid.sim.plant) ---
+    substep_rate_hz: 400.0         # open: integration rate, 10 substeps per T_s (exact lags, semi-implicit Euler)
+    thrust_delay_s: 0.04           # open ("experimentally derived delay terms" [42]): 40 ms offboard link + ESC latency, quantised to 1/substep_rate
+    yaw_rate_cmd_delay_s: 0.04     # open: same 40 ms transport delay on the yaw-rate command
+    motor_time_constant_s: 0.02    # open: first-order motor/thrust lag of a sub-kg quadrotor (0 = none)
+    attitude_time_constant_s: 0.1  # open: first-order roll/pitch response of the autopilot's attitude loop
+    velocity_kp_per_s: 2.8         # open: forward/lateral PI (the paper's LQRI); with tau_att 0.1 s places poles at -2, -2, -6 1/s
+    velocity_ki_per_s2: 2.4        # open: integral gain of the same loop; rejects the wind drag
+    max_tilt_rad: 0.349065850      # open: 20 deg roll/pitch command limit
+    horizontal_drag_per_s: 0.3     # open: linear rotor drag / mass, typical 0.1-0.5 1/s for small quadrotors
+    vertical_drag_per_s: 0.15      # open: vertical linear drag / mass (not in the VPC model, eq. 22)
+    max_thrust_n: 13.0             # open: physical thrust limit, about 2x hover (the VPC bounds F to [6, 7] N anyway)
+    turbulence_enabled: true
+    turbulence_scale: 0.1          # open: w_g ~ N(0, I3) rad/s (Table II) drawn per T_s and multiplied by this; at 1.0 the 1 rad/s
+                                   # yaw disturbance dwarfs the 10 deg/s (0.175 rad/s) yaw authority; 0.1 gives ~0.03 rad/s yaw-rate std
+    wind_enabled: true
+    wind_std_mps: 0.25             # w_a ~ N(0, 0.25 I3) m/s, read as the std per axis (Table II units are not squared); once per encounter
+    actuation_noise_enabled: true
+    actuation_noise_std: [0.02, 0.02]  # q_c on [F (N), Omega (rad/s)], 0.02 read as the std (Table II swaps the units of q_c and q_s), drawn per T_s
+    # --- camera (spiral_avoid.sim.camera) ---
+    camera_feature_noise_std_rad: 0.04  # q_s: std 0.04 rad on sigma and gamma (vs_s), added in the camera frame
+    feature_noise_enabled: true
+    camera_mount_rpy_rad: [0.0, 0.0, 0.0]  # open: camera frame = body frame (FRD); mount translation neglected (eq. 16)
+    # --- encounters (spiral_avoid.sim.encounters) ---
+    t_cpa_min_s: 5.0               # t_cpa ~ U[5, 55] s
+    t_cpa_max_s: 55.0
+    r0_min_m: 0.0                  # r0 in [0, 40] m: encounters outside are resampled
+    r0_max_m: 40.0
+    intruder_speed_max_mps: 0.5    # v_t ~ U[-0.5, 0.5]^3 m/s
+    miss_distance_min_m: 0.5       # open: non-collision miss ~ U[0.5, 2.5] m perpendicular to the relative velocity;
+    miss_distance_max_m: 2.5       # 0.5 = 2x the 0.25 m collision radius, 2.5 just beyond r* = 2 m so it is still a conflict
+    duration_margin_s: 15.0        # open: each run lasts t_cpa + 15 s so the stopping criterion can fire after the CPA
+    own_initial_position_ned_m: [0.0, 0.0, -10.0]  # open: start 10 m above the NED origin (no ground model)
+    own_initial_heading_rad: 0.0   # open: start heading north; the geometry is relative, so this loses no generality

@@ -83,6 +83,47 @@ SCHEMA: dict[str, dict[str, ParamSpec]] = {
         "epsilon": _f(0.0, 1e6, "", "stopping threshold on J_psi*"),
         "vertical_rate_gain_per_s": _f(0.0, 100.0, "1/s", "regular-control vertical-rate gain"),
     },
+    "quadrotor_sim": {
+        # plant (spiral_avoid.sim.plant)
+        "substep_rate_hz": _f(1.0, 1e5, "Hz", "plant integration (substep) rate"),
+        "thrust_delay_s": _f(0.0, 1.0, "s", "transport delay of the thrust command"),
+        "yaw_rate_cmd_delay_s": _f(0.0, 1.0, "s", "transport delay of the yaw-rate command"),
+        "motor_time_constant_s": _f(0.0, 1.0, "s", "first-order thrust (motor) lag, 0 = none"),
+        "attitude_time_constant_s": _f(0.0, 5.0, "s", "first-order roll/pitch response"),
+        "velocity_kp_per_s": _f(0.0, 100.0, "1/s", "velocity loop proportional gain"),
+        "velocity_ki_per_s2": _f(0.0, 100.0, "1/s^2", "velocity loop integral gain"),
+        "max_tilt_rad": _f(0.0, 1.5, "rad", "roll/pitch command limit of the velocity loop"),
+        "horizontal_drag_per_s": _f(0.0, 10.0, "1/s", "linear drag / mass, horizontal"),
+        "vertical_drag_per_s": _f(0.0, 10.0, "1/s", "linear drag / mass, vertical"),
+        "max_thrust_n": _f(0.0, 1e3, "N", "physical thrust limit of the plant"),
+        "turbulence_enabled": ParamSpec("bool", doc="turbulence w_g on/off"),
+        "turbulence_scale": _f(0.0, 10.0, "", "gain on w_g ~ N(0, I3) rad/s"),
+        "wind_enabled": ParamSpec("bool", doc="ambient wind w_a on/off"),
+        "wind_std_mps": _f(0.0, 20.0, "m/s", "std of each axis of w_a, drawn once per encounter"),
+        "actuation_noise_enabled": ParamSpec("bool", doc="actuation noise q_c on/off"),
+        "actuation_noise_std": ParamSpec(
+            "float_list", 0.0, 10.0, "N, rad/s", "std of q_c on [F, Omega]", True, 2
+        ),
+        # camera (spiral_avoid.sim.camera)
+        "camera_feature_noise_std_rad": _f(0.0, 1.0, "rad", "std of q_s on sigma and gamma"),
+        "feature_noise_enabled": ParamSpec("bool", doc="feature noise q_s on/off"),
+        "camera_mount_rpy_rad": ParamSpec(
+            "float_list", -math.pi, math.pi, "rad", "camera->body roll, pitch, yaw", True, 3
+        ),
+        # encounters (spiral_avoid.sim.encounters)
+        "t_cpa_min_s": _f(0.0, 1e4, "s", "time to closest approach, lower bound"),
+        "t_cpa_max_s": _f(0.0, 1e4, "s", "time to closest approach, upper bound"),
+        "r0_min_m": _f(0.0, 1e4, "m", "initial range, lower bound"),
+        "r0_max_m": _f(0.0, 1e4, "m", "initial range, upper bound"),
+        "intruder_speed_max_mps": _f(0.0, 100.0, "m/s", "intruder velocity bound per NED axis"),
+        "miss_distance_min_m": _f(0.0, 1e3, "m", "non-collision miss distance, lower bound"),
+        "miss_distance_max_m": _f(0.0, 1e3, "m", "non-collision miss distance, upper bound"),
+        "duration_margin_s": _f(0.0, 1e4, "s", "run length after t_cpa"),
+        "own_initial_position_ned_m": ParamSpec(
+            "float_list", -1e6, 1e6, "m", "own start position NED", True, 3
+        ),
+        "own_initial_heading_rad": _f(-math.pi, math.pi, "rad", "own start heading"),
+    },
 }
 
 DEFAULT_PARAMS_DIR = Path(__file__).resolve().parents[2] / "params"
@@ -159,7 +200,7 @@ def load_params(
     *,
     schema: Mapping[str, Mapping[str, ParamSpec]] | None = None,
     overrides: Mapping[str, Mapping[str, Any]] | None = None,
-) -> dict[str, dict[str, ParamValue]]:
+) -> dict[str, dict[str, Any]]:
     """Load and validate parameter files; returns ``{node: {key: value}}`` with ``/**`` merged in.
 
     Every key must be known to the schema and every schema key must be given: an unknown key, a
@@ -205,7 +246,7 @@ def load_params(
             if spec is None:
                 raise ParameterError(f"override: unknown parameter '{key}' for node '{node}'")
             nodes.setdefault(node, {})[key] = validate_value(f"override: {node}", key, value, spec)
-    result: dict[str, dict[str, ParamValue]] = {}
+    result: dict[str, dict[str, Any]] = {}
     for node, specs in table.items():
         merged = {**common, **nodes.get(node, {})}
         missing = sorted((set(specs) | set(COMMON)) - set(merged))
