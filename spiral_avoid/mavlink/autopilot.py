@@ -1,0 +1,289 @@
+"""PX4's offboard rules as a pure, time-injected state machine (no sockets, no clock).
+
+Rules modelled (PX4 commander behaviour, reduced to the three modes this project flies):
+
+* Modes: ``POSCTL`` (start-up; the vehicle's own position/hover hold), ``OFFBOARD`` (the external
+  yaw-rate + thrust setpoint flies) and ``HOLD`` (PX4 AUTO_LOITER: hover at the current altitude,
+  heading held). ``active_setpoint`` is ``None`` whenever the vehicle's own controller flies.
+* Offboard "proof of life": a setpoint stream counts as present only when consecutive setpoints are
+  less than ``1 / min_stream_rate_hz`` apart (> 2 Hz) and it has lasted ``min_stream_s`` (1 s).
+  Switching to OFFBOARD without it is rejected with ``MAV_RESULT_TEMPORARILY_REJECTED`` (what PX4
+  answers for a denied mode transition) and a STATUSTEXT giving the reason. Switching while disarmed
+  is allowed (PX4 >= 1.14 lets the mode be selected first and armed later); arming in OFFBOARD
+  needs the stream too.
+* Offboard loss: in OFFBOARD, no valid setpoint for more than ``com_of_loss_t_s`` (COM_OF_LOSS_T)
+  switches to HOLD and emits "Offboard signal lost, failsafe: Hold". Like PX4's failsafe
+  (cleared on a mode change), it does not return to OFFBOARD by itself when setpoints resume: the
+  client has to request OFFBOARD again.
+* Non-finite setpoints are ignored: they neither fly nor refresh the stream.
+* Commands are acknowledged only when addressed to this system (target 0 = broadcast);
+  arming is rejected without a valid state estimate; disarming is always accepted (there is no
+  landed detector here).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Final, Literal
+
+from spiral_avoid.mavlink.codec import (
+    ARM_FORCE_MAGIC,
+    MAV_CMD_COMPONENT_ARM_DISARM,
+    MAV_CMD_DO_SET_MODE,
+    MAV_COMP_ID_AUTOPILOT1,
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_TEMPORARILY_REJECTED,
+    MAV_RESULT_UNSUPPORTED,
+    MAV_SEVERITY_CRITICAL,
+    MAV_SEVERITY_INFO,
+    MAV_SEVERITY_WARNING,
+    MAV_STATE_ACTIVE,
+    MAV_STATE_CRITICAL,
+    MAV_STATE_STANDBY,
+    PX4_MODES,
+    CommandLong,
+    px4_mode_name,
+    split_px4_custom_mode,
+)
+
+ModeName = Literal["POSCTL", "OFFBOARD", "HOLD"]
+
+OFFBOARD_LOST_TEXT: Final[str] = "Offboard signal lost, failsafe: Hold"
+OFFBOARD_REJECTED_TEXT: Final[str] = "Offboard rejected: no setpoint stream >2Hz for 1s"
+
+
+@dataclass(frozen=True, slots=True)
+class AckFields:
+    """The fields of the COMMAND_ACK to send back."""
+
+    command: int
+    result: int
+    progress: int = 0
+    result_param2: int = 0
+    target_system: int = 0
+    target_component: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class AutopilotEvent:
+    """A STATUSTEXT to send (MAV_SEVERITY, text)."""
+
+    severity: int
+    text: str
+
+
+class OffboardAutopilot:
+    """PX4-like arming / mode / offboard-failsafe logic. All times ``t`` are seconds on one clock."""
+
+    def __init__(
+        self,
+        com_of_loss_t_s: float = 1.0,
+        min_stream_rate_hz: float = 2.0,
+        min_stream_s: float = 1.0,
+        *,
+        system_id: int = 1,
+        component_id: int = MAV_COMP_ID_AUTOPILOT1,
+        initial_mode: ModeName = "POSCTL",
+        armed: bool = False,
+    ) -> None:
+        if not (com_of_loss_t_s > 0 and min_stream_rate_hz > 0 and min_stream_s >= 0):
+            raise ValueError("com_of_loss_t_s and min_stream_rate_hz must be > 0, min_stream_s >= 0")
+        self.com_of_loss_t_s = float(com_of_loss_t_s)
+        self.min_stream_rate_hz = float(min_stream_rate_hz)
+        self.min_stream_s = float(min_stream_s)
+        self.system_id = int(system_id)
+        self.component_id = int(component_id)
+        self._mode: ModeName = initial_mode
+        self._armed = bool(armed)
+        self._failsafe = False
+        self._estimate_valid = True
+        self._last_sp_t: float | None = None
+        self._stream_start_t: float | None = None
+        self._setpoint: tuple[float, float] | None = None
+        self._events: list[AutopilotEvent] = []
+        self.failsafe_t: float | None = None
+        """Time of the last offboard-loss failsafe."""
+        self.setpoints_accepted = 0
+        self.setpoints_rejected = 0
+
+    # --- state -------------------------------------------------------------------------------
+    @property
+    def armed(self) -> bool:
+        return self._armed
+
+    @property
+    def mode(self) -> ModeName:
+        return self._mode
+
+    @property
+    def failsafe(self) -> bool:
+        """True while in HOLD because the offboard signal was lost."""
+        return self._failsafe
+
+    @property
+    def last_setpoint_t(self) -> float | None:
+        """Receive time of the last valid setpoint."""
+        return self._last_sp_t
+
+    @property
+    def last_setpoint(self) -> tuple[float, float] | None:
+        """The last valid ``(thrust_n, yaw_rate)`` received, whether or not it is flying."""
+        return self._setpoint
+
+    def set_estimate_valid(self, valid: bool) -> None:
+        """The simulator reports whether attitude/position estimates are usable (arming check)."""
+        self._estimate_valid = bool(valid)
+
+    def stream_ok(self, t: float) -> bool:
+        """Offboard proof of life: > ``min_stream_rate_hz`` for at least ``min_stream_s``."""
+        if self._last_sp_t is None or self._stream_start_t is None:
+            return False
+        gap_limit = 1.0 / self.min_stream_rate_hz
+        return (t - self._last_sp_t) < gap_limit and (t - self._stream_start_t) >= self.min_stream_s
+
+    def active_setpoint(self, t: float) -> tuple[float, float] | None:
+        """``(thrust_n, yaw_rate)`` to fly now, or ``None`` when the vehicle's own controller flies.
+
+        Between the last setpoint and the failsafe the last setpoint keeps flying (as PX4 keeps its
+        last offboard setpoint until COM_OF_LOSS_T).
+        """
+        if self._mode != "OFFBOARD" or not self._armed or self._setpoint is None or self._last_sp_t is None:
+            return None
+        if t - self._last_sp_t > self.com_of_loss_t_s:
+            return None
+        return self._setpoint
+
+    def heartbeat_fields(self) -> tuple[int, int, int]:
+        """``(base_mode, custom_mode, system_status)`` for this autopilot's HEARTBEAT."""
+        px4 = PX4_MODES[self._mode]
+        base_mode = px4.base_mode_flags | (MAV_MODE_FLAG_SAFETY_ARMED if self._armed else 0)
+        if not self._armed:
+            status = MAV_STATE_STANDBY
+        elif self._failsafe:
+            status = MAV_STATE_CRITICAL
+        else:
+            status = MAV_STATE_ACTIVE
+        return base_mode, px4.custom_mode, status
+
+    # --- inputs ------------------------------------------------------------------------------
+    def on_setpoint(self, t: float, thrust_n: float, yaw_rate: float) -> bool:
+        """A setpoint arrived at ``t``. Non-finite ones are ignored (return False)."""
+        if not (math.isfinite(t) and math.isfinite(thrust_n) and math.isfinite(yaw_rate)) or thrust_n < 0.0:
+            self.setpoints_rejected += 1
+            return False
+        gap_limit = 1.0 / self.min_stream_rate_hz
+        if self._last_sp_t is None or (t - self._last_sp_t) >= gap_limit or t < self._last_sp_t:
+            self._stream_start_t = t
+        self._last_sp_t = t
+        self._setpoint = (float(thrust_n), float(yaw_rate))
+        self.setpoints_accepted += 1
+        return True
+
+    def _addressed(self, target_system: int, target_component: int) -> bool:
+        return target_system in (0, self.system_id) and target_component in (0, self.component_id)
+
+    def on_command_long(self, t: float, msg: CommandLong) -> AckFields | None:
+        """Handle a COMMAND_LONG; ``None`` when it is addressed to another system (no ACK)."""
+        if not self._addressed(msg.target_system, msg.target_component):
+            return None
+
+        def ack(result: int) -> AckFields:
+            return AckFields(msg.command, result, target_system=msg.src_system, target_component=msg.src_component)
+
+        if msg.command == MAV_CMD_COMPONENT_ARM_DISARM:
+            return ack(self._arm_disarm(t, msg.params[0], msg.params[1]))
+        if msg.command == MAV_CMD_DO_SET_MODE:
+            base_mode = _as_int(msg.params[0])
+            main_mode, sub_mode = _as_int(msg.params[1]), _as_int(msg.params[2])
+            if base_mode is None or main_mode is None or sub_mode is None:
+                self._emit(MAV_SEVERITY_WARNING, "DO_SET_MODE: invalid parameters")
+                return ack(MAV_RESULT_DENIED)
+            return ack(self._set_mode(t, base_mode, main_mode, sub_mode))
+        return ack(MAV_RESULT_UNSUPPORTED)
+
+    def on_set_mode(
+        self,
+        t: float,
+        base_mode: int,
+        custom_mode: int,
+        *,
+        target_system: int | None = None,
+        source: tuple[int, int] = (0, 0),
+    ) -> AckFields | None:
+        """Handle a SET_MODE message; PX4 answers it with a COMMAND_ACK for MAV_CMD_DO_SET_MODE."""
+        if target_system is not None and target_system not in (0, self.system_id):
+            return None
+        main_mode, sub_mode = split_px4_custom_mode(custom_mode)
+        result = self._set_mode(t, int(base_mode), main_mode, sub_mode)
+        return AckFields(MAV_CMD_DO_SET_MODE, result, target_system=source[0], target_component=source[1])
+
+    def tick(self, t: float) -> list[AutopilotEvent]:
+        """Advance to ``t`` (failsafe checks); returns the STATUSTEXT events raised since the last tick."""
+        if self._mode == "OFFBOARD" and (self._last_sp_t is None or t - self._last_sp_t > self.com_of_loss_t_s):
+            self._mode = "HOLD"
+            self._failsafe = True
+            self.failsafe_t = t
+            self._emit(MAV_SEVERITY_CRITICAL, OFFBOARD_LOST_TEXT)
+        events, self._events = self._events, []
+        return events
+
+    # --- internals ---------------------------------------------------------------------------
+    def _emit(self, severity: int, text: str) -> None:
+        self._events.append(AutopilotEvent(severity, text))
+
+    def _arm_disarm(self, t: float, param1: float, param2: float) -> int:
+        action = _as_int(param1)
+        if action not in (0, 1):
+            self._emit(MAV_SEVERITY_WARNING, f"Unsupported ARM_DISARM param: {param1:.3f}")
+            return MAV_RESULT_DENIED
+        force = math.isfinite(param2) and round(param2) == ARM_FORCE_MAGIC
+        if action == 0:
+            if self._armed:
+                self._armed = False
+                self._emit(MAV_SEVERITY_INFO, "Disarmed by external command")
+            return MAV_RESULT_ACCEPTED
+        if self._armed:
+            return MAV_RESULT_ACCEPTED
+        if not force:
+            if not self._estimate_valid:
+                self._emit(MAV_SEVERITY_CRITICAL, "Arming denied: no valid position estimate")
+                return MAV_RESULT_TEMPORARILY_REJECTED
+            if self._mode == "OFFBOARD" and not self.stream_ok(t):
+                self._emit(MAV_SEVERITY_CRITICAL, "Arming denied: no offboard signal")
+                return MAV_RESULT_TEMPORARILY_REJECTED
+        self._armed = True
+        self._emit(MAV_SEVERITY_INFO, "Armed by external command")
+        return MAV_RESULT_ACCEPTED
+
+    def _set_mode(self, t: float, base_mode: int, main_mode: int, sub_mode: int) -> int:
+        if not base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self._emit(MAV_SEVERITY_WARNING, "Set mode: only PX4 custom modes are supported")
+            return MAV_RESULT_UNSUPPORTED
+        name = px4_mode_name(main_mode, sub_mode)
+        if name is None:
+            self._emit(MAV_SEVERITY_WARNING, f"Mode {main_mode}/{sub_mode} not supported by this SITL")
+            return MAV_RESULT_UNSUPPORTED
+        if name == "OFFBOARD":
+            if self._mode == "OFFBOARD":
+                return MAV_RESULT_ACCEPTED
+            if not self.stream_ok(t):
+                self._emit(MAV_SEVERITY_CRITICAL, OFFBOARD_REJECTED_TEXT)
+                return MAV_RESULT_TEMPORARILY_REJECTED
+            self._mode = "OFFBOARD"
+        elif name == "HOLD":
+            self._mode = "HOLD"
+        else:
+            self._mode = "POSCTL"
+        self._failsafe = False
+        return MAV_RESULT_ACCEPTED
+
+
+def _as_int(value: float) -> int | None:
+    """A float command parameter that encodes an integer, or None (NaN, inf, out of range)."""
+    if not math.isfinite(value) or abs(value) > 2**31:
+        return None
+    return round(value)

@@ -1,0 +1,754 @@
+"""MAVLink 2 encoding and decoding for the offboard link (pymavlink ``common`` dialect).
+
+Everything here is pure: an :class:`MavlinkEncoder` turns plain values into wire bytes, the
+``decode_*`` functions turn parsed pymavlink messages into small frozen dataclasses, and a
+:class:`DatagramDecoder` turns one UDP datagram into messages while counting (never raising on)
+garbage, truncated frames and bad checksums.
+
+Setpoint convention (``SET_ATTITUDE_TARGET``)
+---------------------------------------------
+The avoidance controller commands a collective thrust ``F`` [N] and a body yaw rate ``Omega``
+[rad/s, body FRD z axis, positive = nose right]. On the wire:
+
+* ``body_yaw_rate = Omega``;
+* ``thrust = clamp(F / thrust_full_scale_n, 0, 1)`` (default full scale 13.0 N, so the 0.66 kg
+  vehicle's ~6.47 N hover is ~0.5);
+* ``type_mask = BODY_ROLL_RATE_IGNORE | BODY_PITCH_RATE_IGNORE | ATTITUDE_IGNORE`` (= 131): roll and
+  pitch are not commanded: they are flown by the vehicle's own velocity-holding outer loop, as in a
+  rate/thrust offboard set-up where the autopilot keeps the horizontal velocity.
+
+Real PX4 (``mavlink_receiver.cpp``) only acts on ``SET_ATTITUDE_TARGET`` when the attitude is given,
+or when *both* roll and pitch rates are given; with mask 131 it publishes nothing. This type mask is
+therefore the contract between this package's client and its own SITL autopilot
+(:mod:`spiral_avoid.mavlink.autopilot`), not something stock PX4 flies.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Final
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+MavMessage = Any
+"""A parsed pymavlink message (pymavlink ships no type information)."""
+
+# --- SET_ATTITUDE_TARGET type mask ------------------------------------------------------------
+IGNORE_BODY_ROLL_RATE: Final[int] = int(mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE)  # 1
+IGNORE_BODY_PITCH_RATE: Final[int] = int(mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE)  # 2
+IGNORE_BODY_YAW_RATE: Final[int] = int(mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)  # 4
+THRUST_BODY_SET: Final[int] = 32  # ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET (newer common.xml than pymavlink's)
+IGNORE_THROTTLE: Final[int] = int(mavlink2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE)  # 64
+IGNORE_ATTITUDE: Final[int] = int(mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)  # 128
+SETPOINT_TYPE_MASK: Final[int] = IGNORE_BODY_ROLL_RATE | IGNORE_BODY_PITCH_RATE | IGNORE_ATTITUDE
+"""The only mask this link sends and accepts: yaw rate + collective thrust (131)."""
+
+DEFAULT_THRUST_FULL_SCALE_N: Final[float] = 13.0
+"""Thrust [N] that maps to a normalised ``thrust`` of 1.0."""
+
+# --- identities and enums used by the link -----------------------------------------------------
+MAV_TYPE_QUADROTOR: Final[int] = int(mavlink2.MAV_TYPE_QUADROTOR)
+MAV_TYPE_ONBOARD_CONTROLLER: Final[int] = int(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
+MAV_TYPE_GCS: Final[int] = int(mavlink2.MAV_TYPE_GCS)
+MAV_AUTOPILOT_PX4: Final[int] = int(mavlink2.MAV_AUTOPILOT_PX4)
+MAV_AUTOPILOT_INVALID: Final[int] = int(mavlink2.MAV_AUTOPILOT_INVALID)
+MAV_COMP_ID_AUTOPILOT1: Final[int] = int(mavlink2.MAV_COMP_ID_AUTOPILOT1)
+MAV_COMP_ID_ONBOARD_COMPUTER: Final[int] = int(mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER)
+
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED: Final[int] = int(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+MAV_MODE_FLAG_SAFETY_ARMED: Final[int] = int(mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+_FLAG_STABILIZE: Final[int] = int(mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED)
+_FLAG_MANUAL_INPUT: Final[int] = int(mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
+_FLAG_AUTO: Final[int] = int(mavlink2.MAV_MODE_FLAG_AUTO_ENABLED)
+_FLAG_GUIDED: Final[int] = int(mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED)
+
+MAV_STATE_STANDBY: Final[int] = int(mavlink2.MAV_STATE_STANDBY)
+MAV_STATE_ACTIVE: Final[int] = int(mavlink2.MAV_STATE_ACTIVE)
+MAV_STATE_CRITICAL: Final[int] = int(mavlink2.MAV_STATE_CRITICAL)
+
+MAV_CMD_COMPONENT_ARM_DISARM: Final[int] = int(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM)  # 400
+MAV_CMD_DO_SET_MODE: Final[int] = int(mavlink2.MAV_CMD_DO_SET_MODE)  # 176
+ARM_FORCE_MAGIC: Final[float] = 21196.0
+"""``param2`` of ARM_DISARM that forces arming/disarming past the checks (PX4 and ArduPilot)."""
+
+MAV_RESULT_ACCEPTED: Final[int] = int(mavlink2.MAV_RESULT_ACCEPTED)
+MAV_RESULT_TEMPORARILY_REJECTED: Final[int] = int(mavlink2.MAV_RESULT_TEMPORARILY_REJECTED)
+MAV_RESULT_DENIED: Final[int] = int(mavlink2.MAV_RESULT_DENIED)
+MAV_RESULT_UNSUPPORTED: Final[int] = int(mavlink2.MAV_RESULT_UNSUPPORTED)
+MAV_RESULT_FAILED: Final[int] = int(mavlink2.MAV_RESULT_FAILED)
+
+MAV_SEVERITY_CRITICAL: Final[int] = int(mavlink2.MAV_SEVERITY_CRITICAL)
+MAV_SEVERITY_WARNING: Final[int] = int(mavlink2.MAV_SEVERITY_WARNING)
+MAV_SEVERITY_NOTICE: Final[int] = int(mavlink2.MAV_SEVERITY_NOTICE)
+MAV_SEVERITY_INFO: Final[int] = int(mavlink2.MAV_SEVERITY_INFO)
+
+STATUSTEXT_CHUNK_LEN: Final[int] = 50
+_UINT32: Final[int] = 0xFFFFFFFF
+
+# --- PX4 custom modes (src/modules/commander/px4_custom_mode.h) ----------------------------------
+PX4_MAIN_MODE_POSCTL: Final[int] = 3
+PX4_MAIN_MODE_AUTO: Final[int] = 4
+PX4_MAIN_MODE_OFFBOARD: Final[int] = 6
+PX4_SUB_MODE_AUTO_LOITER: Final[int] = 3
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """Pack PX4's ``union px4_custom_mode``: main mode in bits 16-23, sub mode in bits 24-31."""
+    return ((int(main_mode) & 0xFF) << 16) | ((int(sub_mode) & 0xFF) << 24)
+
+
+def split_px4_custom_mode(custom_mode: int) -> tuple[int, int]:
+    """``(main_mode, sub_mode)`` of a HEARTBEAT / SET_MODE ``custom_mode``."""
+    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
+
+
+@dataclass(frozen=True, slots=True)
+class Px4Mode:
+    """A PX4 flight mode as this link names it, with the base-mode flags PX4 reports for it."""
+
+    name: str
+    main_mode: int
+    sub_mode: int
+    base_mode_flags: int
+
+    @property
+    def custom_mode(self) -> int:
+        return px4_custom_mode(self.main_mode, self.sub_mode)
+
+
+PX4_MODES: Final[dict[str, Px4Mode]] = {
+    "POSCTL": Px4Mode(
+        "POSCTL", PX4_MAIN_MODE_POSCTL, 0, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _FLAG_STABILIZE | _FLAG_MANUAL_INPUT
+    ),
+    "OFFBOARD": Px4Mode(
+        "OFFBOARD",
+        PX4_MAIN_MODE_OFFBOARD,
+        0,
+        MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _FLAG_AUTO | _FLAG_GUIDED | _FLAG_STABILIZE,
+    ),
+    # PX4's "Hold" is AUTO_LOITER (pymavlink's mavutil calls it "LOITER").
+    "HOLD": Px4Mode(
+        "HOLD",
+        PX4_MAIN_MODE_AUTO,
+        PX4_SUB_MODE_AUTO_LOITER,
+        MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _FLAG_AUTO | _FLAG_GUIDED | _FLAG_STABILIZE,
+    ),
+}
+
+
+def px4_mode_name(main_mode: int, sub_mode: int) -> str | None:
+    """Name of a known mode (``POSCTL``, ``OFFBOARD``, ``HOLD``) or ``None``.
+
+    The OFFBOARD main mode has no sub modes, so its sub mode is ignored (as PX4 does).
+    """
+    if main_mode == PX4_MAIN_MODE_OFFBOARD:
+        return "OFFBOARD"
+    for mode in PX4_MODES.values():
+        if mode.main_mode == main_mode and mode.sub_mode == sub_mode:
+            return mode.name
+    return None
+
+
+# --- decoded records ---------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class DecodeError:
+    """Why a message was not accepted. Returned, never raised."""
+
+    msg_type: str
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeSetpoint:
+    """A decoded yaw-rate + thrust SET_ATTITUDE_TARGET."""
+
+    thrust_n: float
+    yaw_rate_radps: float
+    thrust_normalized: float
+    time_boot_ms: int
+    target_system: int
+    target_component: int
+    type_mask: int
+    src_system: int = 0
+    src_component: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    mav_type: int
+    autopilot: int
+    base_mode: int
+    custom_mode: int
+    system_status: int
+    armed: bool
+    main_mode: int
+    sub_mode: int
+    mode: str | None
+    """``POSCTL`` / ``OFFBOARD`` / ``HOLD`` for a PX4 autopilot in one of those modes, else None."""
+    src_system: int = 0
+    src_component: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Attitude:
+    """ATTITUDE: Euler angles [rad] of body FRD w.r.t. NED and body rates [rad/s]."""
+
+    time_boot_ms: int
+    roll: float
+    pitch: float
+    yaw: float
+    rollspeed: float
+    pitchspeed: float
+    yawspeed: float
+
+
+@dataclass(frozen=True, slots=True)
+class LocalPosition:
+    """LOCAL_POSITION_NED: position [m] and velocity [m/s] in the local NED frame."""
+
+    time_boot_ms: int
+    x: float
+    y: float
+    z: float
+    vx: float
+    vy: float
+    vz: float
+
+
+@dataclass(frozen=True, slots=True)
+class CommandLong:
+    command: int
+    confirmation: int
+    params: tuple[float, float, float, float, float, float, float]
+    target_system: int
+    target_component: int
+    src_system: int = 0
+    src_component: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class SetMode:
+    target_system: int
+    base_mode: int
+    custom_mode: int
+    src_system: int = 0
+    src_component: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class CommandAck:
+    command: int
+    result: int
+    progress: int = 0
+    result_param2: int = 0
+    target_system: int = 0
+    target_component: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class StatusText:
+    severity: int
+    text: str
+    id: int = 0
+    chunk_seq: int = 0
+
+
+Decoded = AttitudeSetpoint | Heartbeat | Attitude | LocalPosition | CommandLong | SetMode | CommandAck | StatusText
+
+
+def thrust_to_normalized(thrust_n: float, thrust_full_scale_n: float = DEFAULT_THRUST_FULL_SCALE_N) -> float:
+    """Thrust [N] -> MAVLink normalised thrust, clamped to [0, 1]."""
+    if not thrust_full_scale_n > 0.0:
+        raise ValueError(f"thrust_full_scale_n must be > 0, got {thrust_full_scale_n}")
+    return min(1.0, max(0.0, thrust_n / thrust_full_scale_n))
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _src(msg: MavMessage) -> tuple[int, int]:
+    try:
+        return int(msg.get_srcSystem()), int(msg.get_srcComponent())
+    except (AttributeError, TypeError):  # hand-built message without a header
+        return 0, 0
+
+
+def _type_is(msg: MavMessage, expected: str) -> DecodeError | None:
+    try:
+        msg_type = str(msg.get_type())
+    except AttributeError:
+        return DecodeError("?", f"not a MAVLink message: {type(msg).__name__}")
+    if msg_type != expected:
+        return DecodeError(msg_type, f"expected {expected}")
+    return None
+
+
+# --- decoders ------------------------------------------------------------------------------------
+def decode_set_attitude_target(
+    msg: MavMessage, *, thrust_full_scale_n: float = DEFAULT_THRUST_FULL_SCALE_N
+) -> AttitudeSetpoint | DecodeError:
+    """SET_ATTITUDE_TARGET -> (thrust [N], yaw rate [rad/s]) or a :class:`DecodeError`.
+
+    Accepted only with yaw rate and throttle in use, attitude ignored, roll/pitch rates ignored
+    (roll and pitch are the vehicle's own loop) and finite values with thrust in [0, 1].
+    """
+    err = _type_is(msg, "SET_ATTITUDE_TARGET")
+    if err is not None:
+        return err
+    name = "SET_ATTITUDE_TARGET"
+    try:
+        mask = int(msg.type_mask)
+        thrust = float(msg.thrust)
+        yaw_rate = float(msg.body_yaw_rate)
+        time_boot_ms = int(msg.time_boot_ms)
+        target = (int(msg.target_system), int(msg.target_component))
+    except (AttributeError, TypeError, ValueError) as exc:
+        return DecodeError(name, f"malformed fields: {exc}")
+    if mask & (IGNORE_BODY_YAW_RATE | IGNORE_THROTTLE | THRUST_BODY_SET):
+        return DecodeError(name, f"type_mask {mask} ignores yaw rate or throttle (need {SETPOINT_TYPE_MASK})")
+    if not mask & IGNORE_ATTITUDE:
+        return DecodeError(name, f"type_mask {mask}: attitude setpoints are not supported (need {SETPOINT_TYPE_MASK})")
+    if (mask & (IGNORE_BODY_ROLL_RATE | IGNORE_BODY_PITCH_RATE)) != (IGNORE_BODY_ROLL_RATE | IGNORE_BODY_PITCH_RATE):
+        return DecodeError(name, f"type_mask {mask}: roll/pitch rates are flown by the vehicle, set their ignore bits")
+    if not _finite(thrust, yaw_rate):
+        return DecodeError(name, f"non-finite setpoint (thrust={thrust}, body_yaw_rate={yaw_rate})")
+    if not 0.0 <= thrust <= 1.0:
+        return DecodeError(name, f"normalised thrust {thrust} outside [0, 1]")
+    src_system, src_component = _src(msg)
+    return AttitudeSetpoint(
+        thrust_n=thrust * thrust_full_scale_n,
+        yaw_rate_radps=yaw_rate,
+        thrust_normalized=thrust,
+        time_boot_ms=time_boot_ms,
+        target_system=target[0],
+        target_component=target[1],
+        type_mask=mask,
+        src_system=src_system,
+        src_component=src_component,
+    )
+
+
+def decode_heartbeat(msg: MavMessage) -> Heartbeat | DecodeError:
+    err = _type_is(msg, "HEARTBEAT")
+    if err is not None:
+        return err
+    try:
+        base_mode = int(msg.base_mode)
+        custom_mode = int(msg.custom_mode)
+        autopilot = int(msg.autopilot)
+        hb = (int(msg.type), autopilot, base_mode, custom_mode, int(msg.system_status))
+    except (AttributeError, TypeError, ValueError) as exc:
+        return DecodeError("HEARTBEAT", f"malformed fields: {exc}")
+    main_mode, sub_mode = split_px4_custom_mode(custom_mode)
+    mode = None
+    if autopilot == MAV_AUTOPILOT_PX4 and base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        mode = px4_mode_name(main_mode, sub_mode)
+    src_system, src_component = _src(msg)
+    return Heartbeat(
+        mav_type=hb[0],
+        autopilot=hb[1],
+        base_mode=hb[2],
+        custom_mode=hb[3],
+        system_status=hb[4],
+        armed=bool(base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
+        main_mode=main_mode,
+        sub_mode=sub_mode,
+        mode=mode,
+        src_system=src_system,
+        src_component=src_component,
+    )
+
+
+def decode_attitude(msg: MavMessage) -> Attitude | DecodeError:
+    err = _type_is(msg, "ATTITUDE")
+    if err is not None:
+        return err
+    try:
+        values = tuple(float(getattr(msg, f)) for f in ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"))
+        time_boot_ms = int(msg.time_boot_ms)
+    except (AttributeError, TypeError, ValueError) as exc:
+        return DecodeError("ATTITUDE", f"malformed fields: {exc}")
+    if not _finite(*values):
+        return DecodeError("ATTITUDE", "non-finite attitude")
+    return Attitude(time_boot_ms, *values)
+
+
+def decode_local_position_ned(msg: MavMessage) -> LocalPosition | DecodeError:
+    err = _type_is(msg, "LOCAL_POSITION_NED")
+    if err is not None:
+        return err
+    try:
+        values = tuple(float(getattr(msg, f)) for f in ("x", "y", "z", "vx", "vy", "vz"))
+        time_boot_ms = int(msg.time_boot_ms)
+    except (AttributeError, TypeError, ValueError) as exc:
+        return DecodeError("LOCAL_POSITION_NED", f"malformed fields: {exc}")
+    if not _finite(*values):
+        return DecodeError("LOCAL_POSITION_NED", "non-finite local position")
+    return LocalPosition(time_boot_ms, *values)
+
+
+def decode_command_long(msg: MavMessage) -> CommandLong | DecodeError:
+    err = _type_is(msg, "COMMAND_LONG")
+    if err is not None:
+        return err
+    try:
+        p = tuple(float(getattr(msg, f"param{i}")) for i in range(1, 8))
+        params = (p[0], p[1], p[2], p[3], p[4], p[5], p[6])
+        fields = (int(msg.command), int(msg.confirmation), int(msg.target_system), int(msg.target_component))
+    except (AttributeError, TypeError, ValueError) as exc:
+        return DecodeError("COMMAND_LONG", f"malformed fields: {exc}")
+    src_system, src_component = _src(msg)
+    return CommandLong(fields[0], fields[1], params, fields[2], fields[3], src_system, src_component)
+
+
+def decode_set_mode(msg: MavMessage) -> SetMode | DecodeError:
+    err = _type_is(msg, "SET_MODE")
+    if err is not None:
+        return err
+    try:
+        fields = (int(msg.target_system), int(msg.base_mode), int(msg.custom_mode))
+    except (AttributeError, TypeError, ValueError) as exc:
+        return DecodeError("SET_MODE", f"malformed fields: {exc}")
+    src_system, src_component = _src(msg)
+    return SetMode(*fields, src_system=src_system, src_component=src_component)
+
+
+def decode_command_ack(msg: MavMessage) -> CommandAck | DecodeError:
+    err = _type_is(msg, "COMMAND_ACK")
+    if err is not None:
+        return err
+    try:
+        return CommandAck(
+            command=int(msg.command),
+            result=int(msg.result),
+            progress=int(getattr(msg, "progress", 0)),
+            result_param2=int(getattr(msg, "result_param2", 0)),
+            target_system=int(getattr(msg, "target_system", 0)),
+            target_component=int(getattr(msg, "target_component", 0)),
+        )
+    except (AttributeError, TypeError, ValueError) as exc:
+        return DecodeError("COMMAND_ACK", f"malformed fields: {exc}")
+
+
+def decode_statustext(msg: MavMessage) -> StatusText | DecodeError:
+    err = _type_is(msg, "STATUSTEXT")
+    if err is not None:
+        return err
+    try:
+        text = msg.text
+        if isinstance(text, bytes | bytearray):
+            text = bytes(text).split(b"\x00", 1)[0].decode("ascii", errors="replace")
+        return StatusText(int(msg.severity), str(text), int(getattr(msg, "id", 0)), int(getattr(msg, "chunk_seq", 0)))
+    except (AttributeError, TypeError, ValueError) as exc:
+        return DecodeError("STATUSTEXT", f"malformed fields: {exc}")
+
+
+def decode_message(
+    msg: MavMessage, *, thrust_full_scale_n: float = DEFAULT_THRUST_FULL_SCALE_N
+) -> Decoded | DecodeError | None:
+    """Decode any message this link uses; ``None`` for other message types."""
+    try:
+        msg_type = str(msg.get_type())
+    except AttributeError:
+        return DecodeError("?", f"not a MAVLink message: {type(msg).__name__}")
+    if msg_type == "SET_ATTITUDE_TARGET":
+        return decode_set_attitude_target(msg, thrust_full_scale_n=thrust_full_scale_n)
+    decoder = _DECODERS.get(msg_type)
+    return decoder(msg) if decoder is not None else None
+
+
+_DECODERS: Final[dict[str, Any]] = {
+    "HEARTBEAT": decode_heartbeat,
+    "ATTITUDE": decode_attitude,
+    "LOCAL_POSITION_NED": decode_local_position_ned,
+    "COMMAND_LONG": decode_command_long,
+    "SET_MODE": decode_set_mode,
+    "COMMAND_ACK": decode_command_ack,
+    "STATUSTEXT": decode_statustext,
+}
+
+
+# --- encoder -----------------------------------------------------------------------------------
+class MavlinkEncoder:
+    """Packs messages as MAVLink 2 frames from one (system, component), with a running sequence."""
+
+    def __init__(self, system_id: int, component_id: int) -> None:
+        self._mav = mavlink2.MAVLink(None, srcSystem=int(system_id), srcComponent=int(component_id))
+        self.system_id = int(system_id)
+        self.component_id = int(component_id)
+
+    def pack(self, msg: MavMessage) -> bytes:
+        """Serialise a pymavlink message object and advance the sequence number."""
+        buf: bytes = msg.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        return buf
+
+    def set_attitude_target(
+        self,
+        thrust_n: float,
+        yaw_rate_radps: float,
+        time_boot_ms: int,
+        target_system: int = 1,
+        target_component: int = 1,
+        *,
+        thrust_full_scale_n: float = DEFAULT_THRUST_FULL_SCALE_N,
+    ) -> bytes:
+        """Yaw-rate + thrust setpoint (see the module docstring). Raises ValueError on non-finite input."""
+        if not _finite(thrust_n, yaw_rate_radps):
+            raise ValueError(f"non-finite setpoint: thrust_n={thrust_n}, yaw_rate_radps={yaw_rate_radps}")
+        msg = mavlink2.MAVLink_set_attitude_target_message(
+            int(time_boot_ms) & _UINT32,
+            int(target_system),
+            int(target_component),
+            SETPOINT_TYPE_MASK,
+            (1.0, 0.0, 0.0, 0.0),
+            0.0,
+            0.0,
+            float(yaw_rate_radps),
+            thrust_to_normalized(thrust_n, thrust_full_scale_n),
+        )
+        return self.pack(msg)
+
+    def heartbeat(
+        self, *, mav_type: int, autopilot: int, base_mode: int, custom_mode: int, system_status: int
+    ) -> bytes:
+        return self.pack(
+            mavlink2.MAVLink_heartbeat_message(
+                int(mav_type), int(autopilot), int(base_mode) & 0xFF, int(custom_mode) & _UINT32, int(system_status), 3
+            )
+        )
+
+    def autopilot_heartbeat(self, *, armed: bool, mode: str, system_status: int) -> bytes:
+        """HEARTBEAT of a PX4 quadrotor in ``mode`` (a key of :data:`PX4_MODES`)."""
+        px4 = PX4_MODES[mode]
+        base_mode = px4.base_mode_flags | (MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        return self.heartbeat(
+            mav_type=MAV_TYPE_QUADROTOR,
+            autopilot=MAV_AUTOPILOT_PX4,
+            base_mode=base_mode,
+            custom_mode=px4.custom_mode,
+            system_status=system_status,
+        )
+
+    def attitude(
+        self,
+        time_boot_ms: int,
+        roll: float,
+        pitch: float,
+        yaw: float,
+        rollspeed: float,
+        pitchspeed: float,
+        yawspeed: float,
+    ) -> bytes:
+        return self.pack(
+            mavlink2.MAVLink_attitude_message(
+                int(time_boot_ms) & _UINT32, roll, pitch, yaw, rollspeed, pitchspeed, yawspeed
+            )
+        )
+
+    def local_position_ned(
+        self, time_boot_ms: int, x: float, y: float, z: float, vx: float, vy: float, vz: float
+    ) -> bytes:
+        return self.pack(mavlink2.MAVLink_local_position_ned_message(int(time_boot_ms) & _UINT32, x, y, z, vx, vy, vz))
+
+    def command_long(
+        self,
+        command: int,
+        params: tuple[float, ...] = (),
+        *,
+        target_system: int = 1,
+        target_component: int = 1,
+        confirmation: int = 0,
+    ) -> bytes:
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        if len(p) != 7:
+            raise ValueError(f"COMMAND_LONG takes at most 7 params, got {len(params)}")
+        return self.pack(
+            mavlink2.MAVLink_command_long_message(
+                int(target_system), int(target_component), int(command), int(confirmation) & 0xFF, *p
+            )
+        )
+
+    def arm_disarm(
+        self,
+        arm: bool,
+        *,
+        target_system: int = 1,
+        target_component: int = 1,
+        force: bool = False,
+        confirmation: int = 0,
+    ) -> bytes:
+        """COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (param1 1 = arm, 0 = disarm; param2 21196 = force)."""
+        return self.command_long(
+            MAV_CMD_COMPONENT_ARM_DISARM,
+            (1.0 if arm else 0.0, ARM_FORCE_MAGIC if force else 0.0),
+            target_system=target_system,
+            target_component=target_component,
+            confirmation=confirmation,
+        )
+
+    def set_mode_command(
+        self, mode: str, *, target_system: int = 1, target_component: int = 1, confirmation: int = 0
+    ) -> bytes:
+        """COMMAND_LONG MAV_CMD_DO_SET_MODE as MAVSDK/QGC send it to PX4.
+
+        param1 = base mode with CUSTOM_MODE_ENABLED, param2 = PX4 main mode, param3 = PX4 sub mode.
+        """
+        px4 = PX4_MODES[mode]
+        return self.command_long(
+            MAV_CMD_DO_SET_MODE,
+            (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(px4.main_mode), float(px4.sub_mode)),
+            target_system=target_system,
+            target_component=target_component,
+            confirmation=confirmation,
+        )
+
+    def set_mode(self, mode: str, *, target_system: int = 1) -> bytes:
+        """The (deprecated) SET_MODE message with a PX4 custom mode."""
+        px4 = PX4_MODES[mode]
+        return self.pack(
+            mavlink2.MAVLink_set_mode_message(int(target_system), MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, px4.custom_mode)
+        )
+
+    def command_ack(
+        self,
+        command: int,
+        result: int,
+        *,
+        progress: int = 0,
+        result_param2: int = 0,
+        target_system: int = 0,
+        target_component: int = 0,
+    ) -> bytes:
+        return self.pack(
+            mavlink2.MAVLink_command_ack_message(
+                int(command), int(result), int(progress), int(result_param2), int(target_system), int(target_component)
+            )
+        )
+
+    def statustext(self, severity: int, text: str, *, chunk_id: int = 0) -> list[bytes]:
+        """STATUSTEXT frame(s). Text over 50 characters is split into chunks sharing ``chunk_id``.
+
+        ``chunk_id`` must be non-zero for a multi-chunk text (MAVLink 2 convention); a text that
+        fits one frame is sent with id 0.
+        """
+        raw = text.encode("ascii", errors="replace")
+        if len(raw) <= STATUSTEXT_CHUNK_LEN:
+            return [self.pack(mavlink2.MAVLink_statustext_message(int(severity), raw, 0, 0))]
+        if not 0 < chunk_id <= 0xFFFF:
+            raise ValueError("a multi-chunk STATUSTEXT needs a chunk_id in 1..65535")
+        chunks = [raw[i : i + STATUSTEXT_CHUNK_LEN] for i in range(0, len(raw), STATUSTEXT_CHUNK_LEN)]
+        if len(chunks[-1]) == STATUSTEXT_CHUNK_LEN:
+            chunks.append(b"")  # an empty (null) chunk terminates a text that is an exact multiple of 50
+        if len(chunks) > 256:
+            raise ValueError("STATUSTEXT too long")
+        return [
+            self.pack(mavlink2.MAVLink_statustext_message(int(severity), c, chunk_id, seq))
+            for seq, c in enumerate(chunks)
+        ]
+
+
+class StatusTextAssembler:
+    """Reassembles chunked STATUSTEXT (MAVLink 2 ``id`` / ``chunk_seq``) into whole texts."""
+
+    def __init__(self, max_pending: int = 16) -> None:
+        self._pending: dict[tuple[int, int], list[StatusText]] = {}
+        self._max_pending = max_pending
+
+    def push(self, part: StatusText, *, src: int = 0) -> StatusText | None:
+        """Feed one STATUSTEXT; returns the whole text when it is complete."""
+        if part.id == 0:
+            return part
+        key = (src, part.id)
+        parts = self._pending.setdefault(key, [])
+        parts.append(part)
+        if len(part.text) >= STATUSTEXT_CHUNK_LEN:
+            if len(self._pending) > self._max_pending:
+                self._pending.pop(next(iter(self._pending)))
+            return None
+        del self._pending[key]
+        parts.sort(key=lambda p: p.chunk_seq)
+        return StatusText(part.severity, "".join(p.text for p in parts), part.id, 0)
+
+
+# --- datagram decoding ---------------------------------------------------------------------------
+@dataclass
+class DecodeStats:
+    """Counters of what a :class:`DatagramDecoder` saw."""
+
+    datagrams: int = 0
+    messages: int = 0
+    garbage_runs: int = 0
+    """Runs of bytes skipped while looking for a frame start."""
+    garbage_bytes: int = 0
+    bad_crc: int = 0
+    truncated: int = 0
+    """Datagrams that ended inside a frame."""
+    malformed: int = 0
+    """Frames with a bad length, flags or payload."""
+    unknown_msgid: int = 0
+    internal_errors: int = 0
+
+    @property
+    def errors(self) -> int:
+        return self.garbage_runs + self.bad_crc + self.truncated + self.malformed + self.internal_errors
+
+
+class DatagramDecoder:
+    """Parses UDP datagrams into pymavlink messages without ever raising.
+
+    Each datagram is parsed on its own (UDP keeps message boundaries): bytes of a frame cut off at
+    the end of a datagram are counted as truncated and dropped, so they cannot swallow the start
+    of the next datagram.
+    """
+
+    def __init__(self, stats: DecodeStats | None = None) -> None:
+        self.stats = stats if stats is not None else DecodeStats()
+        self._mav = mavlink2.MAVLink(None)
+        self._mav.robust_parsing = True
+
+    def _reset(self) -> None:
+        mav = self._mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
+
+    def decode(self, data: bytes | bytearray | memoryview) -> list[MavMessage]:
+        """All well-formed messages in ``data``, in order."""
+        stats = self.stats
+        stats.datagrams += 1
+        out: list[MavMessage] = []
+        try:
+            msg = self._mav.parse_char(bytes(data))
+            while msg is not None:
+                msg_type = msg.get_type()
+                if msg_type == "BAD_DATA":
+                    reason = str(getattr(msg, "reason", ""))
+                    if reason == "Bad prefix":
+                        stats.garbage_runs += 1
+                        stats.garbage_bytes += len(msg.data)
+                    elif "CRC" in reason:
+                        stats.bad_crc += 1
+                    else:
+                        stats.malformed += 1
+                elif msg_type.startswith("UNKNOWN_"):
+                    stats.unknown_msgid += 1
+                else:
+                    stats.messages += 1
+                    out.append(msg)
+                msg = self._mav.parse_char(b"")
+            if self._mav.buf_len() > 0:
+                stats.truncated += 1
+        except Exception:  # a receiver must survive any byte sequence
+            stats.internal_errors += 1
+        finally:
+            self._reset()
+        return out
+
+
+def decode_datagram(data: bytes | bytearray | memoryview, stats: DecodeStats | None = None) -> list[MavMessage]:
+    """Decode one datagram; garbage, truncated and bad-CRC bytes are counted in ``stats``."""
+    return DatagramDecoder(stats).decode(data)

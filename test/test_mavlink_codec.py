@@ -1,0 +1,295 @@
+"""MAVLink codec: setpoint round trips, PX4 mode encoding, and a receiver that never raises."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+
+from spiral_avoid.mavlink import codec
+from spiral_avoid.mavlink.codec import (
+    SETPOINT_TYPE_MASK,
+    AttitudeSetpoint,
+    DatagramDecoder,
+    DecodeError,
+    DecodeStats,
+    MavlinkEncoder,
+    StatusTextAssembler,
+    decode_datagram,
+    decode_message,
+    decode_set_attitude_target,
+)
+
+F32_EPS = float(np.finfo(np.float32).eps)
+
+
+def one(data: bytes, stats: DecodeStats | None = None) -> object:
+    msgs = decode_datagram(data, stats)
+    assert len(msgs) == 1, msgs
+    return msgs[0]
+
+
+def raw_set_attitude_target(thrust: float, yaw_rate: float, type_mask: int = SETPOINT_TYPE_MASK) -> bytes:
+    """A SET_ATTITUDE_TARGET packed by pymavlink itself, bypassing our encoder's checks."""
+    mav = mavlink2.MAVLink(None, srcSystem=42, srcComponent=191)
+    msg = mav.set_attitude_target_encode(0, 1, 1, type_mask, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, yaw_rate, thrust)
+    return bytes(msg.pack(mav))
+
+
+# --- SET_ATTITUDE_TARGET -------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("thrust_n", "yaw_rate"),
+    [(6.47, 0.0), (6.0, -math.radians(10.0)), (7.0, math.radians(10.0)), (6.5, 1e-4), (0.0, -3.0)],
+)
+def test_set_attitude_target_round_trip(thrust_n: float, yaw_rate: float) -> None:
+    enc = MavlinkEncoder(1, 191)
+    frame = enc.set_attitude_target(thrust_n, yaw_rate, 123456, 1, 1)
+    assert frame[0] == 0xFD  # MAVLink 2
+    assert int.from_bytes(frame[7:10], "little") == 82  # SET_ATTITUDE_TARGET
+    sp = decode_set_attitude_target(one(frame))
+    assert isinstance(sp, AttitudeSetpoint), sp
+    # float32 on the wire: thrust is normalised by 13 N, so the error is relative to the full scale
+    assert abs(sp.thrust_n - thrust_n) <= 13.0 * F32_EPS
+    assert abs(sp.yaw_rate_radps - yaw_rate) <= max(abs(yaw_rate), 1e-30) * F32_EPS
+    assert sp.thrust_normalized == pytest.approx(thrust_n / 13.0, rel=F32_EPS, abs=F32_EPS)
+    assert (sp.time_boot_ms, sp.target_system, sp.target_component) == (123456, 1, 1)
+    assert (sp.src_system, sp.src_component) == (1, 191)
+
+
+def test_set_attitude_target_type_mask_bits_exact() -> None:
+    sp = decode_set_attitude_target(one(MavlinkEncoder(1, 191).set_attitude_target(6.5, 0.1, 0)))
+    assert isinstance(sp, AttitudeSetpoint)
+    assert sp.type_mask == 0b1000_0011 == 131
+    assert sp.type_mask == (
+        mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+        | mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+        | mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+    )
+    assert not sp.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+    assert not sp.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+
+
+def test_hover_thrust_is_about_half_and_thrust_is_clamped() -> None:
+    enc = MavlinkEncoder(1, 191)
+    hover = decode_set_attitude_target(one(enc.set_attitude_target(6.47, 0.0, 0)))
+    assert isinstance(hover, AttitudeSetpoint)
+    assert hover.thrust_normalized == pytest.approx(0.4977, abs=1e-4)
+    high = decode_set_attitude_target(one(enc.set_attitude_target(20.0, 0.0, 0)))
+    low = decode_set_attitude_target(one(enc.set_attitude_target(-1.0, 0.0, 0)))
+    assert isinstance(high, AttitudeSetpoint) and isinstance(low, AttitudeSetpoint)
+    assert (high.thrust_normalized, high.thrust_n) == (1.0, 13.0)
+    assert (low.thrust_normalized, low.thrust_n) == (0.0, 0.0)
+    custom = decode_set_attitude_target(
+        one(enc.set_attitude_target(6.5, 0.0, 0, thrust_full_scale_n=6.5)), thrust_full_scale_n=6.5
+    )
+    assert isinstance(custom, AttitudeSetpoint) and custom.thrust_normalized == 1.0 and custom.thrust_n == 6.5
+
+
+@pytest.mark.parametrize(("thrust", "yaw_rate"), [(math.nan, 0.0), (0.5, math.nan), (0.5, math.inf), (-math.inf, 0.0)])
+def test_non_finite_setpoints_are_rejected_not_raised(thrust: float, yaw_rate: float) -> None:
+    with pytest.raises(ValueError, match="non-finite"):
+        MavlinkEncoder(1, 191).set_attitude_target(thrust * 13.0, yaw_rate, 0)
+    result = decode_set_attitude_target(one(raw_set_attitude_target(thrust, yaw_rate)))
+    assert isinstance(result, DecodeError)
+    assert result.msg_type == "SET_ATTITUDE_TARGET"
+    assert "non-finite" in result.reason
+
+
+@pytest.mark.parametrize(
+    ("type_mask", "fragment"),
+    [
+        (0, "attitude"),  # attitude + rates: not this link's setpoint
+        (SETPOINT_TYPE_MASK | 4, "yaw rate"),  # yaw rate ignored
+        (SETPOINT_TYPE_MASK | 64, "throttle"),  # throttle ignored
+        (SETPOINT_TYPE_MASK & ~1, "roll/pitch"),  # roll rate commanded
+    ],
+)
+def test_unsupported_type_masks_are_rejected(type_mask: int, fragment: str) -> None:
+    result = decode_set_attitude_target(one(raw_set_attitude_target(0.5, 0.1, type_mask)))
+    assert isinstance(result, DecodeError)
+    assert fragment in result.reason
+
+
+def test_out_of_range_thrust_and_wrong_types_are_rejected() -> None:
+    over = decode_set_attitude_target(one(raw_set_attitude_target(1.5, 0.0)))
+    assert isinstance(over, DecodeError) and "outside" in over.reason
+    hb = one(MavlinkEncoder(1, 1).autopilot_heartbeat(armed=False, mode="POSCTL", system_status=3))
+    wrong = decode_set_attitude_target(hb)
+    assert isinstance(wrong, DecodeError) and wrong.msg_type == "HEARTBEAT"
+    not_a_message = decode_set_attitude_target(object())
+    assert isinstance(not_a_message, DecodeError)
+    assert isinstance(decode_message(b"bytes"), DecodeError)
+
+
+# --- HEARTBEAT and PX4 modes ---------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("mode", "main", "sub", "custom", "mavutil_name"),
+    [
+        ("POSCTL", 3, 0, 3 << 16, "POSCTL"),
+        ("OFFBOARD", 6, 0, 393216, "OFFBOARD"),
+        ("HOLD", 4, 3, (4 << 16) | (3 << 24), "LOITER"),
+    ],
+)
+@pytest.mark.parametrize("armed", [False, True])
+def test_heartbeat_px4_custom_mode(mode: str, main: int, sub: int, custom: int, mavutil_name: str, armed: bool) -> None:
+    frame = MavlinkEncoder(1, 1).autopilot_heartbeat(armed=armed, mode=mode, system_status=4)
+    hb = codec.decode_heartbeat(one(frame))
+    assert isinstance(hb, codec.Heartbeat)
+    assert hb.mav_type == mavlink2.MAV_TYPE_QUADROTOR
+    assert hb.autopilot == mavlink2.MAV_AUTOPILOT_PX4
+    assert hb.custom_mode == custom
+    assert (hb.main_mode, hb.sub_mode, hb.mode) == (main, sub, mode)
+    assert hb.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert bool(hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED) is armed
+    assert hb.armed is armed
+    assert mavutil.interpret_px4_mode(hb.base_mode, hb.custom_mode) == mavutil_name
+    assert codec.split_px4_custom_mode(codec.px4_custom_mode(main, sub)) == (main, sub)
+
+
+def test_non_px4_heartbeat_has_no_mode_name() -> None:
+    frame = MavlinkEncoder(255, 0).heartbeat(
+        mav_type=mavlink2.MAV_TYPE_GCS,
+        autopilot=mavlink2.MAV_AUTOPILOT_INVALID,
+        base_mode=0,
+        custom_mode=0,
+        system_status=4,
+    )
+    hb = codec.decode_heartbeat(one(frame))
+    assert isinstance(hb, codec.Heartbeat) and hb.mode is None and not hb.armed
+
+
+# --- telemetry, commands, acks, statustext --------------------------------------------------------
+def test_attitude_and_local_position_round_trip() -> None:
+    enc = MavlinkEncoder(1, 1)
+    att = codec.decode_attitude(one(enc.attitude(1000, 0.1, -0.2, 3.0, 0.01, -0.02, 0.17)))
+    pos = codec.decode_local_position_ned(one(enc.local_position_ned(1001, 1.0, -2.0, -10.0, 0.1, 0.0, -0.5)))
+    assert isinstance(att, codec.Attitude) and isinstance(pos, codec.LocalPosition)
+    assert att.time_boot_ms == 1000 and pos.time_boot_ms == 1001
+    assert np.allclose(
+        [att.roll, att.pitch, att.yaw, att.rollspeed, att.pitchspeed, att.yawspeed],
+        [0.1, -0.2, 3.0, 0.01, -0.02, 0.17],
+        rtol=F32_EPS,
+        atol=0,
+    )
+    assert np.allclose([pos.x, pos.y, pos.z, pos.vx, pos.vy, pos.vz], [1, -2, -10, 0.1, 0, -0.5], rtol=F32_EPS, atol=0)
+    bad = codec.decode_attitude(one(enc.attitude(1, math.nan, 0, 0, 0, 0, 0)))
+    assert isinstance(bad, DecodeError) and "non-finite" in bad.reason
+
+
+def test_commands_round_trip() -> None:
+    enc = MavlinkEncoder(1, 191)
+    arm = codec.decode_command_long(one(enc.arm_disarm(True, target_system=1, target_component=1, force=True)))
+    assert isinstance(arm, codec.CommandLong)
+    assert arm.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM == 400
+    assert arm.params[:2] == (1.0, 21196.0) and (arm.src_system, arm.src_component) == (1, 191)
+    setm = codec.decode_command_long(one(enc.set_mode_command("HOLD", confirmation=2)))
+    assert isinstance(setm, codec.CommandLong)
+    assert setm.command == mavlink2.MAV_CMD_DO_SET_MODE == 176
+    assert setm.params[:3] == (1.0, 4.0, 3.0) and setm.confirmation == 2
+    legacy = codec.decode_set_mode(one(enc.set_mode("OFFBOARD", target_system=1)))
+    assert isinstance(legacy, codec.SetMode)
+    assert legacy.custom_mode == 6 << 16 and legacy.base_mode & 1
+    ack = codec.decode_command_ack(one(enc.command_ack(176, 1, target_system=1, target_component=191)))
+    assert ack == codec.CommandAck(176, mavlink2.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0, 1, 191)
+
+
+def test_statustext_short_and_chunked() -> None:
+    enc = MavlinkEncoder(1, 1)
+    (frame,) = enc.statustext(mavlink2.MAV_SEVERITY_CRITICAL, "Offboard signal lost")
+    short = codec.decode_statustext(one(frame))
+    assert short == codec.StatusText(2, "Offboard signal lost", 0, 0)
+    text = "".join(chr(ord("a") + i % 26) for i in range(120))
+    frames = enc.statustext(4, text, chunk_id=9)
+    assert len(frames) == 3
+    assembler = StatusTextAssembler()
+    out = []
+    for frame in frames:
+        part = codec.decode_statustext(one(frame))
+        assert isinstance(part, codec.StatusText) and part.id == 9
+        whole = assembler.push(part)
+        if whole is not None:
+            out.append(whole)
+    assert [w.text for w in out] == [text]
+    exact = enc.statustext(4, "x" * 100, chunk_id=3)  # a multiple of 50 gets an empty terminating chunk
+    assert len(exact) == 3
+
+
+def test_decode_message_ignores_types_the_link_does_not_use() -> None:
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    sys_status = mav.sys_status_encode(0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert decode_message(one(bytes(sys_status.pack(mav)))) is None
+
+
+def test_sequence_number_increments_and_wraps() -> None:
+    enc = MavlinkEncoder(1, 1)
+    seqs = [enc.attitude(0, 0, 0, 0, 0, 0, 0)[4] for _ in range(258)]
+    assert seqs[:3] == [0, 1, 2] and seqs[255] == 255 and seqs[256] == 0
+
+
+# --- the robust datagram decoder ------------------------------------------------------------------
+def _frame() -> bytes:
+    return MavlinkEncoder(1, 191).set_attitude_target(6.47, 0.05, 1)
+
+
+def test_garbage_before_a_frame_is_counted_and_skipped() -> None:
+    stats = DecodeStats()
+    msgs = decode_datagram(b"hello" + _frame(), stats)
+    assert [m.get_type() for m in msgs] == ["SET_ATTITUDE_TARGET"]
+    assert (stats.garbage_runs, stats.garbage_bytes, stats.messages) == (1, 5, 1)
+
+
+def test_truncated_frame_is_counted_and_does_not_poison_the_next_datagram() -> None:
+    decoder = DatagramDecoder()
+    frame = _frame()
+    assert decoder.decode(frame[:-3]) == []
+    assert decoder.stats.truncated == 1
+    assert decoder.decode(frame[:2]) == []  # a lone header start
+    assert decoder.stats.truncated == 2
+    msgs = decoder.decode(frame)
+    assert [m.get_type() for m in msgs] == ["SET_ATTITUDE_TARGET"]
+    assert decoder.stats.messages == 1 and decoder.stats.errors == 2
+
+
+def test_bad_crc_is_counted_and_the_following_frame_still_decodes() -> None:
+    stats = DecodeStats()
+    bad = bytearray(_frame())
+    bad[12] ^= 0x5A  # corrupt a payload byte
+    assert decode_datagram(bytes(bad), stats) == []
+    assert stats.bad_crc == 1
+    msgs = decode_datagram(bytes(bad) + _frame(), stats)
+    assert len(msgs) == 1 and stats.bad_crc == 2 and stats.messages == 1
+
+
+def test_random_and_mutated_datagrams_never_raise() -> None:
+    rng = random.Random(1234)
+    decoder = DatagramDecoder()
+    good = [
+        _frame(),
+        MavlinkEncoder(1, 1).autopilot_heartbeat(armed=True, mode="OFFBOARD", system_status=4),
+        MavlinkEncoder(1, 1).attitude(5, 0.1, 0.2, 0.3, 0, 0, 0),
+    ]
+    decoded = 0
+    for i in range(3000):
+        kind = i % 3
+        if kind == 0:
+            data = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 300)))
+        elif kind == 1:
+            mutated = bytearray(rng.choice(good))
+            for _ in range(rng.randrange(1, 4)):
+                mutated[rng.randrange(len(mutated))] = rng.randrange(256)
+            data = bytes(mutated)
+        else:
+            frame = rng.choice(good)
+            data = frame[: rng.randrange(len(frame))]
+        decoded += len(decoder.decode(data))
+    s = decoder.stats
+    assert s.datagrams == 3000
+    assert s.internal_errors == 0
+    assert s.bad_crc > 0 and s.truncated > 0 and s.garbage_runs > 0
+    # every message that survived is one the link can decode without an exception
+    assert decoded == s.messages
+    assert decoder.decode(_frame())[0].get_type() == "SET_ATTITUDE_TARGET"
