@@ -26,6 +26,18 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
+            # ROS executables: ros2 run spiral_avoid <name>
+            "feature_ingest = spiral_avoid.nodes.feature_ingest:main",
+            "avoidance_decision = spiral_avoid.nodes.avoidance_decision:main",
+            "vpc_controller = spiral_avoid.nodes.vpc_controller:main",
+            "resolution_supervisor = spiral_avoid.nodes.resolution_supervisor:main",
+            "mavlink_bridge = spiral_avoid.nodes.mavlink_bridge:main",
+            "quadrotor_sim = spiral_avoid.nodes.quadrotor_sim:main",
+            "recorder = spiral_avoid.bags.recorder:main",
+            # user tools
+            "spiral-avoid-launch = spiral_avoid.launch:main",
+            "spiral-avoid-campaign = spiral_avoid.campaign.cli:main",
+            "spiral-avoid-replay = spiral_avoid.bags.replay:main",
             "spiral-avoid-demo = spiral_avoid.demo:main",
             "spiral-avoid-bench-vpc = spiral_avoid.bench.vpc:main",
         ],

@@ -17,6 +17,8 @@ feature_ingest:
     rate_process_noise: 0.05       # open in the paper: white-acceleration PSD of the feature-rate filter, rad^2/s^3
     max_frame_gap_s: 1.0           # open: a gap longer than this restarts the rate filter
     min_frames_for_rate: 5         # open: frames before the rate estimate is trusted (0.4 s at 10 Hz)
+    decision_process_noise: 0.001  # open: PSD of the slow filter whose rates feed Algorithms 1-2 (steady rate std 0.029 rad/s)
+    ready_rate_std_radps: 0.04     # decide once that rate std <= vs_sdot = 0.04 rad/s (12 frames, 1.1 s, at the defaults)
 
 avoidance_decision:
   ros__parameters:
@@ -46,7 +48,9 @@ resolution_supervisor:
   ros__parameters:
     lambda: 0.1                    # eq. (32) heading weight
     epsilon: 0.15                  # stopping threshold on J_psi*
-    vertical_rate_gain_per_s: 2.0  # open: regular control F = m (g + k z_dot), clamped to the thrust bounds
+    vertical_rate_gain_per_s: 2.0  # open: regular control F = m (g + kp z_dot + ki int z_dot), clamped to [6, 7] N
+    vertical_rate_integral_gain_per_s2: 1.0  # open: ki; with kp = 2 the altitude loop is critically damped at 1 1/s
+    heading_gain_per_s: 1.0        # open: regular control Omega = -k (psi - psi_hold), clamped to 10 deg/s
 
 # In-process / SITL-style simulator: the plant of section V.A, the camera and the encounter generator
 # (spiral_avoid.sim). The common /** keys (T_s, T_i, v, mass, g, yaw-rate lag) apply here too.

@@ -98,3 +98,39 @@ def test_missing_stale_or_nan_controller_falls_back_to_regular(kwargs: dict[str,
     assert (out.thrust_n, out.yaw_rate_cmd_radps) == regular_control(0.0, CFG)
     assert out.mode is Mode.AVOIDING and out.note
     assert math.isfinite(out.thrust_n)
+
+
+def test_regular_controller_holds_altitude_against_a_constant_disturbance() -> None:
+    """PI on z_dot: under a constant push the vertical rate returns to 0 and the altitude offset is push/ki."""
+    from spiral_avoid.core.supervisor import RegularController
+
+    reg = RegularController(CFG)
+    dt, z, zd = 0.025, 0.0, 0.0
+    m, g, push = CFG.mass_kg, CFG.gravity_mps2, 0.3  # m/s^2 downward disturbance
+    for _ in range(int(30 / dt)):
+        f, _ = reg.command(zd, 0.0, dt)
+        zd += dt * (g + push - f / m)
+        z += dt * zd
+    assert abs(zd) < 1e-3
+    assert z == pytest.approx(push / CFG.vertical_rate_integral_gain_per_s2, rel=0.02)  # a P-only loop drifts forever
+
+
+def test_regular_controller_holds_heading_and_is_bounded() -> None:
+    from spiral_avoid.core.supervisor import RegularController
+
+    reg = RegularController(CFG, psi_hold=0.2)
+    _, w = reg.command(0.0, 0.2 + math.pi - 0.1, 0.025)  # wrapped error is pi - 0.1: turn back, saturated
+    assert w == -CFG.yaw_rate_cmd_max_radps
+    _, w = reg.command(0.0, 0.25, 0.025)
+    assert w == pytest.approx(-CFG.heading_gain_per_s * 0.05)
+    f, w = reg.command(math.nan, math.nan, 0.025)
+    assert math.isfinite(f) and w == 0.0
+
+
+def test_supervisor_resumes_regular_control_on_the_heading_at_k_s() -> None:
+    sup = ResolutionSupervisor(CFG)
+    sup.detect(0, 0.0)
+    sup.step(1, 0.0, j_s=0.01, predicted_headings=[0.0] * 11, vpc_u=(6.5, 0.1), psi=0.7)
+    assert sup.mode is Mode.RESOLVED
+    out = sup.step(2, 0.0, psi=0.8)  # drifted 0.1 rad right of the heading held at k_s
+    assert out.yaw_rate_cmd_radps == pytest.approx(-CFG.heading_gain_per_s * 0.1)

@@ -55,6 +55,8 @@ SCHEMA: dict[str, dict[str, ParamSpec]] = {
         "rate_process_noise": _f(1e-9, 100.0, "rad^2/s^3", "rate filter white-acceleration PSD"),
         "max_frame_gap_s": _f(0.0, 60.0, "s", "gap after which the rate filter restarts"),
         "min_frames_for_rate": ParamSpec("int", 2, 100, "frames", "frames before rates are trusted"),
+        "decision_process_noise": _f(1e-9, 100.0, "rad^2/s^3", "slow (decision) rate filter PSD"),
+        "ready_rate_std_radps": _f(1e-6, 10.0, "rad/s", "decision-rate std at which the decision is taken"),
     },
     "avoidance_decision": {
         "feature_bound_rad": _f(0.0, 1.0, "rad", "vs_s, expected feature uncertainty"),
@@ -82,6 +84,8 @@ SCHEMA: dict[str, dict[str, ParamSpec]] = {
         "lambda": _f(0.0, 1e6, "", "heading weight of eq. (32)"),
         "epsilon": _f(0.0, 1e6, "", "stopping threshold on J_psi*"),
         "vertical_rate_gain_per_s": _f(0.0, 100.0, "1/s", "regular-control vertical-rate gain"),
+        "vertical_rate_integral_gain_per_s2": _f(0.0, 100.0, "1/s^2", "regular-control altitude (integral) gain"),
+        "heading_gain_per_s": _f(0.0, 100.0, "1/s", "regular-control heading-hold gain"),
     },
     "quadrotor_sim": {
         # plant (spiral_avoid.sim.plant)

@@ -1,6 +1,11 @@
 """Feature-rate estimation from image-rate features (a small Kalman filter on wrapped angles).
 
 Each feature (sigma, gamma) has its own constant-rate Kalman filter with state [angle, rate].
+Two filters run side by side on the same frames: a responsive one (``process_noise``) whose
+features and rates feed the controller, and a slow one (``decision_process_noise``) whose rates
+feed Algorithms 1-2. The estimate is ``ready`` for the decision once the slow filter's rate
+standard deviation is at most ``ready_rate_std_radps`` (the paper's expected rate uncertainty
+vs_sdot, so eta = vs_s * vs_sdot means what the paper assumes) and ``min_frames`` have been fused.
 Innovations use the wrapped difference, so gamma crossing +-pi does not produce a rate spike;
 sigma is kept in [0, pi]. Frames may be missing: the filter predicts over the real elapsed
 time, and a gap longer than ``max_gap_s`` restarts it.
@@ -27,6 +32,8 @@ class RateFilterConfig:
     process_noise: float = 0.05
     max_gap_s: float = 1.0
     min_frames: int = 5
+    decision_process_noise: float = 0.001
+    ready_rate_std_radps: float = 0.04
 
     @classmethod
     def from_params(cls, p: Mapping[str, Any]) -> RateFilterConfig:
@@ -36,6 +43,8 @@ class RateFilterConfig:
             process_noise=float(p["rate_process_noise"]),
             max_gap_s=float(p["max_frame_gap_s"]),
             min_frames=int(p["min_frames_for_rate"]),
+            decision_process_noise=float(p["decision_process_noise"]),
+            ready_rate_std_radps=float(p["ready_rate_std_radps"]),
         )
 
 
@@ -50,6 +59,9 @@ class FeatureEstimate:
     gamma_dot: float
     ready: bool
     frames: int
+    decision_sigma_dot: float = 0.0
+    decision_gamma_dot: float = 0.0
+    rate_std: float = math.inf
 
 
 class _AngleKF:
@@ -102,6 +114,9 @@ class FeatureRateFilter:
         r = self.cfg.measurement_std_rad**2
         self._sigma = _AngleKF(False, r, self.cfg.process_noise)
         self._gamma = _AngleKF(True, r, self.cfg.process_noise)
+        self._sigma_d = _AngleKF(False, r, self.cfg.decision_process_noise)
+        self._gamma_d = _AngleKF(True, r, self.cfg.decision_process_noise)
+        self._filters = ((self._sigma, self._sigma_d), (self._gamma, self._gamma_d))
         self._t: float | None = None
         self._frames = 0
         self.restarts = 0
@@ -129,15 +144,18 @@ class FeatureRateFilter:
         if self._t is None or t - self._t > self.cfg.max_gap_s:
             if self._t is not None:
                 self.restarts += 1
-            self._sigma.start(sigma)
-            self._gamma.start(gamma)
+            for pair, z in zip(self._filters, (sigma, gamma), strict=True):
+                for kf in pair:
+                    kf.start(z)
             self._frames = 1
         else:
             dt = t - self._t
-            for kf, z in ((self._sigma, sigma), (self._gamma, gamma)):
-                kf.predict(dt)
-                kf.update(z)
-            self._sigma.x = min(math.pi, max(0.0, self._sigma.x))
+            for pair, z in zip(self._filters, (sigma, gamma), strict=True):
+                for kf in pair:
+                    kf.predict(dt)
+                    kf.update(z)
+            for kf in self._filters[0]:
+                kf.x = min(math.pi, max(0.0, kf.x))
             self._frames += 1
         self._t = t
         return self.estimate(t)
@@ -149,12 +167,18 @@ class FeatureRateFilter:
         dt = max(0.0, t - self._t)
         s, sd = self._sigma.peek(dt)
         g, gd = self._gamma.peek(dt)
+        rate_std = math.sqrt(max(self._sigma_d.p11, self._gamma_d.p11))
         return FeatureEstimate(
             t=t,
             sigma=min(math.pi, max(0.0, s)),
             gamma=g,
             sigma_dot=sd,
             gamma_dot=gd,
-            ready=self._frames >= self.cfg.min_frames and dt <= self.cfg.max_gap_s,
+            ready=self._frames >= self.cfg.min_frames
+            and dt <= self.cfg.max_gap_s
+            and rate_std <= self.cfg.ready_rate_std_radps,
             frames=self._frames,
+            decision_sigma_dot=self._sigma_d.v,
+            decision_gamma_dot=self._gamma_d.v,
+            rate_std=rate_std,
         )

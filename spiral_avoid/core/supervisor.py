@@ -1,9 +1,13 @@
 """Resolution supervisor: J_psi* (eqs. 32-33) and the regular/avoidance/regular switch (34-36).
 
 ``J_psi* = J_s* + lambda * sum_{j=k}^{N_p} (psi_j (-) psi_kd) L (psi_j (-) psi_kd)`` with
-``L = max Q_mn``, computed outside the controller from the VPC's predicted headings. Regular
-control holds heading and altitude: yaw-rate command zero and thrust regulating the vertical rate
-to zero, ``F = m (g + k z_dot)`` clamped to the thrust bounds (z_dot > 0 is descending, NED).
+``L = max Q_mn``, computed outside the controller from the VPC's predicted headings.
+
+Regular control holds heading and altitude (the paper's PID loops regulating vertical rate and
+yaw rate to zero): :class:`RegularController` commands ``F = m (g + kp z_dot + ki int z_dot dt)``
+clamped to the thrust bounds (z_dot > 0 is descending, NED; the integral is the altitude change,
+so a steady disturbance d leaves an altitude offset d/ki instead of a drift) and ``Omega = -k_psi (psi (-) psi_hold)``
+clamped to the yaw-rate bound, holding the heading it had when regular control (re)started.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from spiral_avoid.core.angles import wrap_array
+from spiral_avoid.core.angles import wrap, wrap_array
 from spiral_avoid.core.errors import InvalidInputError
 
 
@@ -39,8 +43,11 @@ class SupervisorConfig:
     mass_kg: float = 0.66
     gravity_mps2: float = 9.81
     vertical_rate_gain_per_s: float = 2.0
+    vertical_rate_integral_gain_per_s2: float = 1.0
+    heading_gain_per_s: float = 1.0
     thrust_min_n: float = 6.0
     thrust_max_n: float = 7.0
+    yaw_rate_cmd_max_radps: float = math.radians(10.0)
 
     @classmethod
     def from_params(cls, sup: Mapping[str, Any], vpc: Mapping[str, Any]) -> SupervisorConfig:
@@ -52,8 +59,11 @@ class SupervisorConfig:
             mass_kg=float(sup["mass_kg"]),
             gravity_mps2=float(sup["gravity_mps2"]),
             vertical_rate_gain_per_s=float(sup["vertical_rate_gain_per_s"]),
+            vertical_rate_integral_gain_per_s2=float(sup["vertical_rate_integral_gain_per_s2"]),
+            heading_gain_per_s=float(sup["heading_gain_per_s"]),
             thrust_min_n=float(vpc["thrust_min_n"]),
             thrust_max_n=float(vpc["thrust_max_n"]),
+            yaw_rate_cmd_max_radps=float(vpc["yaw_rate_cmd_max_radps"]),
         )
 
 
@@ -67,10 +77,47 @@ def j_psi(j_s: float, predicted_headings: ArrayLike, psi_kd: float, *, lam: floa
 
 
 def regular_control(z_dot: float, cfg: SupervisorConfig) -> tuple[float, float]:
-    """Regular control (thrust N, yaw-rate command rad/s): hold altitude and heading."""
+    """Stateless proportional part of regular control (thrust N, yaw-rate command rad/s)."""
     zd = z_dot if math.isfinite(z_dot) else 0.0
     thrust = cfg.mass_kg * (cfg.gravity_mps2 + cfg.vertical_rate_gain_per_s * zd)
     return min(cfg.thrust_max_n, max(cfg.thrust_min_n, thrust)), 0.0
+
+
+class RegularController:
+    """Regular control: PI on the vertical rate (altitude hold) and P on the heading error.
+
+    Call :meth:`command` once per control period ``dt`` (s) with the measured ``z_dot`` (m/s, NED)
+    and heading ``psi`` (rad). Non-finite inputs are treated as zero error for that step, so the
+    output is always finite and inside the bounds. The integrator stops while the thrust saturates.
+    """
+
+    def __init__(self, cfg: SupervisorConfig | None = None, *, psi_hold: float | None = None) -> None:
+        self.cfg = cfg or SupervisorConfig()
+        self.psi_hold = psi_hold
+        self.integral = 0.0
+
+    def reset(self, psi_hold: float | None) -> None:
+        """Restart: hold ``psi_hold`` (rad; None = the heading of the next call) and the current altitude."""
+        self.psi_hold = psi_hold
+        self.integral = 0.0
+
+    def command(self, z_dot: float, psi: float | None, dt: float) -> tuple[float, float]:
+        """(thrust N, yaw-rate command rad/s) for this control period."""
+        c = self.cfg
+        zd = z_dot if math.isfinite(z_dot) else 0.0
+        base = c.mass_kg * c.gravity_mps2
+        accel = c.vertical_rate_gain_per_s * zd + c.vertical_rate_integral_gain_per_s2 * self.integral
+        raw = base + c.mass_kg * accel
+        thrust = min(c.thrust_max_n, max(c.thrust_min_n, raw))
+        if thrust == raw and math.isfinite(dt) and dt > 0.0:
+            self.integral += zd * dt
+        omega = 0.0
+        if psi is not None and math.isfinite(psi):
+            if self.psi_hold is None:
+                self.psi_hold = psi
+            err = wrap(psi - self.psi_hold)
+            omega = max(-c.yaw_rate_cmd_max_radps, min(c.yaw_rate_cmd_max_radps, -c.heading_gain_per_s * err))
+        return thrust, omega
 
 
 @dataclass(frozen=True)
@@ -93,8 +140,10 @@ class ResolutionSupervisor:
     first step after ``k_d`` with ``J_psi* <= epsilon``. Once resolved it never switches back.
     """
 
-    def __init__(self, cfg: SupervisorConfig | None = None) -> None:
+    def __init__(self, cfg: SupervisorConfig | None = None, *, dt: float = 0.025) -> None:
         self.cfg = cfg or SupervisorConfig()
+        self.dt = dt
+        self.regular = RegularController(self.cfg)
         self.mode = Mode.REGULAR
         self.k_d: int | None = None
         self.k_s: int | None = None
@@ -119,14 +168,19 @@ class ResolutionSupervisor:
         predicted_headings: Sequence[float] | ArrayLike | None = None,
         vpc_u: tuple[float, float] | None = None,
         vpc_ok: bool = True,
+        psi: float | None = None,
     ) -> SupervisorOutput:
         """Advance to step ``k``; returns the active setpoint.
 
         While avoiding, ``j_s``, ``predicted_headings`` and ``vpc_u`` come from the VPC. If they are
         missing, non-finite or ``vpc_ok`` is false (stale or failed controller), the setpoint
         falls back to regular control for this step and the note says why; the mode is kept.
+        ``psi`` (rad) is the measured heading for the regular controller's heading hold (None:
+        yaw-rate command zero).
         """
-        reg = regular_control(z_dot, self.cfg)
+        if self.mode is Mode.AVOIDING:
+            self.regular.reset(None)  # regular control resumes from where avoidance leaves it
+        reg = self.regular.command(z_dot, psi, self.dt)
         if self.mode is not Mode.AVOIDING or self.psi_kd is None:
             return SupervisorOutput(k, self.mode, math.nan, reg[0], reg[1], False)
         if j_s is None or predicted_headings is None or vpc_u is None or not vpc_ok:
@@ -146,5 +200,7 @@ class ResolutionSupervisor:
         if k > self.k_d and jp <= self.cfg.epsilon:
             self.k_s = k
             self.mode = Mode.RESOLVED
+            self.regular.reset(psi)
+            reg = self.regular.command(z_dot, psi, self.dt)
             return SupervisorOutput(k, self.mode, jp, reg[0], reg[1], True)
         return SupervisorOutput(k, self.mode, jp, float(vpc_u[0]), float(vpc_u[1]), False)

@@ -1,0 +1,1 @@
+"""Monte Carlo encounters, outcome classification, tables and plots."""

@@ -1,0 +1,131 @@
+"""``spiral-avoid-campaign``: the paper's Monte Carlo (Table I), reproducible, with a baseline.
+
+Example::
+
+    spiral-avoid-campaign --encounters 1000 --mix paper --seed 1 --workers 2 --out out/campaign
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from spiral_avoid.campaign.encounter_run import EncounterResult, EncounterRunner
+from spiral_avoid.campaign.engines import jobs_for, run_local, run_ray
+from spiral_avoid.campaign.plots import plot_flight, plot_tracks
+from spiral_avoid.campaign.report import summarise, table_markdown, write_csv, write_summary
+from spiral_avoid.core.errors import SpiralAvoidError
+from spiral_avoid.core.params import load_params
+from spiral_avoid.sim.encounters import MIXES, Encounter, generate_campaign
+
+QUICK_ENCOUNTERS = 12
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line options."""
+    ap = argparse.ArgumentParser(prog="spiral-avoid-campaign", description=(__doc__ or "").splitlines()[0])
+    ap.add_argument("--encounters", type=int, default=1000, help="number of encounters (default 1000)")
+    ap.add_argument("--mix", choices=MIXES, default="paper", help="paper = half collision, half non-collision")
+    ap.add_argument("--seed", type=int, default=1, help="campaign seed (default 1)")
+    ap.add_argument("--workers", type=int, default=2, help="parallel workers (default 2)")
+    ap.add_argument("--out", type=Path, default=Path("out/campaign"), help="output directory")
+    ap.add_argument("--quick", action="store_true", help=f"CI-sized run: {QUICK_ENCOUNTERS} encounters")
+    ap.add_argument("--engine", choices=("local", "ray"), default="local", help="local processes or Ray")
+    ap.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the no-avoidance baseline")
+    ap.add_argument("--plots", type=int, default=15, help="encounters per type to plot (default 15, 0 = none)")
+    ap.add_argument("--params", type=Path, action="append", help="parameter file(s) (default params/*.yaml)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def run_campaign(args: argparse.Namespace) -> dict[str, Any]:
+    """Generate, fly, classify and report; returns the summary."""
+    params = load_params(args.params) if args.params else load_params()
+    n = QUICK_ENCOUNTERS if args.quick else args.encounters
+    if n < 1:
+        raise SpiralAvoidError("--encounters must be >= 1")
+    if args.workers < 1:
+        raise SpiralAvoidError("--workers must be >= 1")
+    encounters = generate_campaign(args.mix, n, args.seed)
+    jobs = jobs_for(encounters, baseline=not args.no_baseline)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "encounters.jsonl").write_text("".join(e.to_json() + "\n" for e in encounters))
+    t0 = time.perf_counter()
+    if args.engine == "ray":
+        stream = run_ray(jobs, params, workers=args.workers, address=args.address)
+    else:
+        stream = run_local(jobs, params, workers=args.workers)
+    results: list[EncounterResult] = []
+    sim_total = sum(e.duration_s for e in encounters) * (1 if args.no_baseline else 2)
+    with tqdm(total=len(jobs), unit="enc", disable=args.no_progress, file=sys.stderr, dynamic_ncols=True) as bar:
+        sim_done = 0.0
+        for r in stream:
+            results.append(r)
+            sim_done += r.sim_s
+            el = time.perf_counter() - t0
+            bar.set_postfix_str(f"{sim_done / max(el, 1e-9):.0f} sim-s/s, {sim_done:.0f}/{sim_total:.0f} sim-s")
+            bar.update(1)
+    wall = time.perf_counter() - t0
+    avoid = sorted((r for r in results if r.avoidance), key=lambda r: r.index)
+    base = sorted((r for r in results if not r.avoidance), key=lambda r: r.index)
+    meta = {
+        "encounters": n,
+        "mix": args.mix,
+        "seed": args.seed,
+        "workers": args.workers,
+        "engine": args.engine,
+        "command": " ".join(sys.argv),
+    }
+    summary = summarise(avoid, base, wall_s=wall, meta=meta)
+    write_summary(out / "summary.json", summary)
+    (out / "table.md").write_text(table_markdown(summary))
+    write_csv(out / "encounters.csv", avoid, base)
+    if args.plots > 0:
+        make_plots(encounters, avoid, params, out, per_type=args.plots)
+    return summary
+
+
+def make_plots(
+    encounters: list[Encounter], avoid: list[EncounterResult], params: Any, out: Path, *, per_type: int
+) -> None:
+    """Fig. 13/17-style track plots per type, and one detailed figure per type (re-flown, recorded)."""
+    runner = EncounterRunner(params)
+    eps = float(params["resolution_supervisor"]["epsilon"])
+    by_index = {e.index: e for e in encounters}
+    for kind in ("collision", "non-collision", "random"):
+        chosen = [r for r in avoid if r.kind == kind][:per_type]
+        if not chosen:
+            continue
+        logs = [runner.fly(by_index[r.index], record=True) for r in chosen]
+        plot_tracks(logs, out / f"tracks_{kind}.png", title=f"{len(logs)} {kind} encounters (k_s: green squares)")
+        worst = min(range(len(chosen)), key=lambda i: chosen[i].min_range_m)
+        r = chosen[worst]
+        plot_flight(logs[worst], out / f"flight_{kind}_{r.index}.png",
+                    title=f"{kind} encounter {r.index}: {r.outcome}, r_min {r.min_range_m:.2f} m", epsilon=eps)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; exit 0 on success, 2 on bad arguments or parameters."""
+    args = build_parser().parse_args(argv)
+    try:
+        summary = run_campaign(args)
+    except SpiralAvoidError as exc:
+        print(f"spiral-avoid-campaign: error: {exc}", file=sys.stderr)
+        return 2
+    print((args.out / "table.md").read_text())
+    print(f"wall {summary['wall_s']:.1f} s, simulated {summary['sim_s']:.0f} s "
+          f"({summary['sim_s_per_wall_s']:.1f} sim-s per wall-s); outputs in {args.out}")
+    print(json.dumps({k: summary[k] for k in ("collision", "non_collision", "risk_ratio")}, default=str)[:2000])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""Fly one encounter in-process with the full plant and classify its outcome (Table I).
+
+Outcomes: ``collision`` (minimum range < 0.25 m), ``successful`` (no collision and the stopping
+criterion fired, i.e. J_psi* <= epsilon at some k > k_d) and ``unsuccessful`` (no collision, the
+criterion never fired). The same function runs the no-avoidance baseline (regular control only).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from spiral_avoid.core.params import load_params
+from spiral_avoid.core.pipeline import AvoidancePipeline
+from spiral_avoid.core.vpc import SphericalVPC
+from spiral_avoid.core.vpc_model import VPCConfig
+from spiral_avoid.sim.camera import CameraConfig, SphericalCamera
+from spiral_avoid.sim.closed_loop import FlightLog, fly
+from spiral_avoid.sim.encounters import Encounter, camera_rng, plant_rng
+from spiral_avoid.sim.plant import PlantConfig, QuadrotorPlant
+
+COLLISION_RADIUS_M = 0.25
+OUTCOMES = ("collision", "successful", "unsuccessful")
+
+
+@dataclass(frozen=True)
+class EncounterResult:
+    """Outcome of one flight, JSON/CSV friendly (times in s of sim time, None when absent)."""
+
+    index: int
+    kind: str
+    seed: int
+    avoidance: bool
+    outcome: str
+    min_range_m: float
+    t_min_range_s: float
+    k_d: int | None
+    k_s: int | None
+    k_d_s: float | None
+    k_s_s: float | None
+    min_j_psi: float
+    decision_branch: str
+    colatitude_branch: str
+    azimuth_branch: str
+    rule: str
+    t_cpa_s: float
+    r0_m: float
+    miss_distance_m: float
+    intruder_speed_mps: float
+    vpc_fallbacks: int
+    frames_rejected: int
+    sim_s: float
+    wall_s: float
+
+    def as_row(self) -> dict[str, Any]:
+        """Flat dict for CSV."""
+        return asdict(self)
+
+
+def classify(min_range_m: float, k_s: int | None) -> str:
+    """Table I outcome of a flight."""
+    if not math.isfinite(min_range_m) or min_range_m < COLLISION_RADIUS_M:
+        return "collision"
+    return "successful" if k_s is not None else "unsuccessful"
+
+
+def overtaking_flag(own_heading_rad: float, own_speed_mps: float) -> Any:
+    """The paper's "qualitative measure of the rate of change of object size" for overtaking.
+
+    Ground truth stands in for it: the intruder is ahead (within +-90 deg of the heading) and moves
+    the same way as the own vehicle, but slower, so the own vehicle is catching it up.
+    """
+    heading = np.array([math.cos(own_heading_rad), math.sin(own_heading_rad), 0.0])
+
+    def flag(own_state: Any, intruder_pos: NDArray[np.float64], intruder_v: NDArray[np.float64]) -> bool:
+        rel = intruder_pos - own_state.position
+        along = float(intruder_v @ heading)
+        return bool(float(rel @ heading) > 0.0 and 0.0 < along < own_speed_mps)
+
+    return flag
+
+
+class EncounterRunner:
+    """Reusable per-process context: parameters and one VPC built once (CasADi set-up is costly)."""
+
+    def __init__(self, params: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+        self.params = {k: dict(v) for k, v in (params or load_params()).items()}
+        self.vpc = SphericalVPC(VPCConfig.from_params(self.params["vpc_controller"]))
+        sim = self.params["quadrotor_sim"]
+        self.plant_cfg = PlantConfig.from_params(sim)
+        self.camera_cfg = CameraConfig.from_params(sim)
+
+    def fly(self, enc: Encounter, *, avoidance: bool = True, record: bool = False) -> FlightLog:
+        """Fly ``enc`` and return the full log."""
+        plant = QuadrotorPlant(
+            self.plant_cfg,
+            plant_rng(enc),
+            position_ned=enc.own_position_ned,
+            yaw_rad=enc.own_heading_rad,
+            speed_mps=enc.own_speed_mps,
+        )
+        camera = SphericalCamera(self.camera_cfg, camera_rng(enc))
+        pipeline = AvoidancePipeline(self.params, avoidance=avoidance, vpc=self.vpc)
+        vt = np.asarray(enc.intruder_velocity_ned, dtype=float)
+        flag = overtaking_flag(enc.own_heading_rad, enc.own_speed_mps)
+        return fly(
+            plant,
+            camera.observe,
+            pipeline,
+            intruder_p0=np.asarray(enc.intruder_position_ned, dtype=float),
+            intruder_v=vt,
+            duration_s=enc.duration_s,
+            image_period_s=self.camera_cfg.image_period_s,
+            overtaking=lambda s, p: flag(s, p, vt),
+            record=record,
+        )
+
+    def run(self, enc: Encounter, *, avoidance: bool = True) -> EncounterResult:
+        """Fly ``enc`` and classify it."""
+        t0 = time.perf_counter()
+        log = self.fly(enc, avoidance=avoidance)
+        wall = time.perf_counter() - t0
+        d = log.decision
+        min_j = log.min_j_psi
+        return EncounterResult(
+            index=enc.index,
+            kind=enc.kind,
+            seed=enc.seed,
+            avoidance=avoidance,
+            outcome=classify(log.min_range_m, log.k_s),
+            min_range_m=log.min_range_m,
+            t_min_range_s=log.t_min_range_s,
+            k_d=log.k_d,
+            k_s=log.k_s,
+            k_d_s=log.k_d_s,
+            k_s_s=log.k_s_s,
+            min_j_psi=min_j,
+            decision_branch=d.branch if d else "",
+            colatitude_branch=d.colatitude.branch.value if d else "",
+            azimuth_branch=d.azimuth.branch.value if d else "",
+            rule=f"{d.colatitude.rule}; {d.azimuth.rule}" if d else "",
+            t_cpa_s=enc.t_cpa_s,
+            r0_m=enc.r0_m,
+            miss_distance_m=enc.miss_distance_m,
+            intruder_speed_mps=float(np.linalg.norm(enc.intruder_velocity_ned)),
+            vpc_fallbacks=log.counters.vpc_fallbacks if log.counters else 0,
+            frames_rejected=log.counters.frames_rejected if log.counters else 0,
+            sim_s=enc.duration_s,
+            wall_s=wall,
+        )

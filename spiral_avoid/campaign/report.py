@@ -1,0 +1,143 @@
+"""Campaign outputs: summary.json, table.md and encounters.csv."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from spiral_avoid.campaign.encounter_run import OUTCOMES, EncounterResult
+from spiral_avoid.campaign.stats import risk_ratio, wilson
+
+TYPE_KEYS = {"collision": "collision", "non-collision": "non_collision", "random": "random"}
+PAPER_TABLE_I = {
+    "collision": {"collisions": 14, "successful": 442, "unsuccessful": 44, "total": 500},
+    "non_collision": {"collisions": 1, "successful": 446, "unsuccessful": 51, "total": 500},
+}
+
+
+def counts(results: Sequence[EncounterResult]) -> dict[str, dict[str, Any]]:
+    """Per encounter type: total, collisions, successful, unsuccessful, with Wilson 95 % intervals."""
+    out: dict[str, dict[str, Any]] = {}
+    for kind, key in TYPE_KEYS.items():
+        rs = [r for r in results if r.kind == kind]
+        n = len(rs)
+        c = {o: sum(r.outcome == o for r in rs) for o in OUTCOMES}
+        out[key] = {
+            "total": n,
+            "collisions": c["collision"],
+            "successful": c["successful"],
+            "unsuccessful": c["unsuccessful"],
+            "ci95": {
+                "collisions": list(wilson(c["collision"], n)),
+                "successful": list(wilson(c["successful"], n)),
+                "unsuccessful": list(wilson(c["unsuccessful"], n)),
+            },
+        }
+    return out
+
+
+def summarise(
+    avoid: Sequence[EncounterResult],
+    base: Sequence[EncounterResult],
+    *,
+    wall_s: float,
+    meta: dict[str, Any],
+) -> dict[str, Any]:
+    """The summary.json object."""
+    summary: dict[str, Any] = counts(avoid)
+    summary["baseline_no_avoidance"] = counts(base) if base else {}
+    k1 = sum(r.outcome == "collision" for r in avoid)
+    k0 = sum(r.outcome == "collision" for r in base)
+    rr, ci = risk_ratio(k1, len(avoid), k0, len(base)) if base else (math.nan, (math.nan, math.nan))
+    summary["risk_ratio"] = {
+        "value": rr,
+        "ci95": list(ci),
+        "collisions_with_avoidance": k1,
+        "collisions_without_avoidance": k0,
+        "n": len(avoid),
+        "definition": "P(collision | avoidance) / P(collision | no avoidance), Katz log interval",
+    }
+    coll_base = [r for r in base if r.kind == "collision"]
+    summary["collision_encounters_collide_unavoided"] = {
+        "fraction": (sum(r.outcome == "collision" for r in coll_base) / len(coll_base)) if coll_base else None,
+        "n": len(coll_base),
+    }
+    sim_s = sum(r.sim_s for r in avoid) + sum(r.sim_s for r in base)
+    summary["wall_s"] = wall_s
+    summary["sim_s"] = sim_s
+    summary["sim_s_per_wall_s"] = sim_s / wall_s if wall_s > 0 else None
+    summary["vpc_fallbacks"] = sum(r.vpc_fallbacks for r in avoid)
+    summary["meta"] = meta
+    return summary
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def write_summary(path: Path, summary: dict[str, Any]) -> None:
+    """summary.json (non-finite numbers as null)."""
+    path.write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+
+
+def table_markdown(summary: dict[str, Any]) -> str:
+    """Table I's layout with this run's numbers next to the paper's."""
+    lines = [
+        "| encounter type | collisions | successful resolution | unsuccessful resolution | total |",
+        "|---|---|---|---|---|",
+    ]
+    names = {"collision": "Collision", "non_collision": "Non-collision", "random": "Random"}
+    for key, name in names.items():
+        s = summary.get(key, {})
+        if not s or not s.get("total"):
+            continue
+        paper = PAPER_TABLE_I.get(key)
+
+        def cell(field: str, s: dict[str, Any] = s, paper: dict[str, int] | None = paper) -> str:
+            v = s[field]
+            return f"{v} (paper {paper[field]})" if paper else str(v)
+
+        total = f"{s['total']} (paper {paper['total']})" if paper else str(s["total"])
+        lines.append(f"| {name} | {cell('collisions')} | {cell('successful')} | {cell('unsuccessful')} | {total} |")
+    base = summary.get("baseline_no_avoidance") or {}
+    if base:
+        lines += ["", "No-avoidance baseline on the same encounters (regular control only):", ""]
+        lines += ["| encounter type | collisions | total |", "|---|---|---|"]
+        for key, name in names.items():
+            b = base.get(key, {})
+            if b and b.get("total"):
+                lines.append(f"| {name} | {b['collisions']} | {b['total']} |")
+    rr = summary.get("risk_ratio", {})
+    if rr and rr.get("value") is not None and math.isfinite(rr["value"]):
+        lo, hi = rr["ci95"]
+        lines += ["", f"Risk ratio P(collision | avoidance) / P(collision | none) = {rr['value']:.4f} "
+                  f"(95 % CI {lo:.4f} - {hi:.4f})."]
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(path: Path, avoid: Sequence[EncounterResult], base: Sequence[EncounterResult]) -> None:
+    """encounters.csv: one row per encounter, with the baseline's outcome and minimum range."""
+    by_index = {r.index: r for r in base}
+    if not avoid:
+        path.write_text("")
+        return
+    fields = [*avoid[0].as_row().keys(), "baseline_outcome", "baseline_min_range_m"]
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        for r in avoid:
+            row = r.as_row()
+            b = by_index.get(r.index)
+            row["baseline_outcome"] = b.outcome if b else ""
+            row["baseline_min_range_m"] = b.min_range_m if b else ""
+            w.writerow(row)

@@ -1,0 +1,160 @@
+"""Closed-loop flight of one encounter in-process: plant + camera + the core avoidance pipeline.
+
+The loop runs at the control period T_s; a camera frame is taken every T_i (the first at t = 0)
+and fused before the control step of the same instant. The minimum range is the exact minimum of
+the piecewise-linear relative motion between control samples, so a fast pass between two samples
+is not missed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from spiral_avoid.core.decision import Decision
+from spiral_avoid.core.pipeline import AvoidancePipeline, PipelineCounters
+from spiral_avoid.core.supervisor import Mode
+
+
+class VehicleStateLike(Protocol):
+    """What the loop reads of a plant's state (NED, rad)."""
+
+    position: NDArray[np.float64]
+    velocity: NDArray[np.float64]
+    roll: float
+    pitch: float
+    yaw: float
+    yaw_rate: float
+
+
+class PlantLike(Protocol):
+    """A vehicle the loop can fly."""
+
+    @property
+    def state(self) -> Any: ...
+
+    def step(self, thrust_n: float, yaw_rate_cmd_radps: float, dt: float) -> None: ...
+
+
+Camera = Callable[[Any, NDArray[np.float64]], NDArray[np.float64]]
+"""(own state, intruder position NED) -> unit bearing in the camera frame."""
+
+
+@dataclass
+class FlightLog:
+    """Time series of one flight (control rate) and its summary."""
+
+    t: list[float] = field(default_factory=list)
+    own: list[NDArray[np.float64]] = field(default_factory=list)
+    intruder: list[NDArray[np.float64]] = field(default_factory=list)
+    range_m: list[float] = field(default_factory=list)
+    mode: list[Mode] = field(default_factory=list)
+    j_psi: list[float] = field(default_factory=list)
+    thrust_n: list[float] = field(default_factory=list)
+    yaw_rate_cmd: list[float] = field(default_factory=list)
+    solve_time_s: list[float] = field(default_factory=list)
+    sigma: list[float] = field(default_factory=list)
+    gamma: list[float] = field(default_factory=list)
+    yaw: list[float] = field(default_factory=list)
+    min_range_m: float = math.inf
+    t_min_range_s: float = math.nan
+    decision: Decision | None = None
+    k_d: int | None = None
+    k_s: int | None = None
+    dt: float = 0.025
+    counters: PipelineCounters | None = None
+    min_j_psi: float = math.inf
+    """Smallest J_psi* seen while avoiding (inf when never computed)."""
+
+    @property
+    def k_d_s(self) -> float | None:
+        """Time of first detection, s."""
+        return None if self.k_d is None else round(self.k_d * self.dt, 6)
+
+    @property
+    def k_s_s(self) -> float | None:
+        """Time at which avoidance stopped, s."""
+        return None if self.k_s is None else round(self.k_s * self.dt, 6)
+
+
+    def arrays(self) -> dict[str, NDArray[np.float64]]:
+        """Numpy views for plotting."""
+        return {
+            "t": np.asarray(self.t),
+            "own": np.asarray(self.own),
+            "intruder": np.asarray(self.intruder),
+            "range": np.asarray(self.range_m),
+            "j_psi": np.asarray(self.j_psi),
+        }
+
+
+def segment_min_distance(d0: NDArray[np.float64], d1: NDArray[np.float64]) -> tuple[float, float]:
+    """Minimum of |d0 + s (d1 - d0)| for s in [0, 1]; returns (distance, s)."""
+    dd = d1 - d0
+    den = float(dd @ dd)
+    s = 0.0 if den < 1e-18 else min(1.0, max(0.0, -float(d0 @ dd) / den))
+    return float(np.linalg.norm(d0 + s * dd)), s
+
+
+def fly(
+    plant: PlantLike,
+    camera: Camera,
+    pipeline: AvoidancePipeline,
+    *,
+    intruder_p0: NDArray[np.float64],
+    intruder_v: NDArray[np.float64],
+    duration_s: float,
+    image_period_s: float,
+    overtaking: Callable[[Any, NDArray[np.float64]], bool] | None = None,
+    record: bool = True,
+) -> FlightLog:
+    """Fly ``duration_s`` of sim time; returns the log with k_d, k_s and the minimum range."""
+    dt = pipeline.dt
+    steps = round(duration_s / dt)
+    frame_every = max(1, round(image_period_s / dt))
+    log = FlightLog(dt=dt)
+    p0 = np.asarray(intruder_p0, dtype=float)
+    vt = np.asarray(intruder_v, dtype=float)
+    prev_rel: NDArray[np.float64] | None = None
+    for k in range(steps + 1):
+        t = k * dt
+        s = plant.state
+        intr = p0 + vt * t
+        rel = intr - s.position
+        if prev_rel is not None:
+            d, frac = segment_min_distance(prev_rel, rel)
+            if d < log.min_range_m:
+                log.min_range_m, log.t_min_range_s = d, t - dt + frac * dt
+        elif float(np.linalg.norm(rel)) < log.min_range_m:
+            log.min_range_m, log.t_min_range_s = float(np.linalg.norm(rel)), t
+        prev_rel = rel
+        if k == steps:
+            break
+        if k % frame_every == 0:
+            ov = overtaking(s, intr) if overtaking is not None else False
+            pipeline.on_frame(t, camera(s, intr), s.roll, s.pitch, overtaking=ov)
+        rec = pipeline.control_step(k, t, float(s.velocity[2]), s.yaw, s.yaw_rate)
+        if record:
+            log.t.append(t)
+            log.own.append(s.position.copy())
+            log.intruder.append(intr)
+            log.range_m.append(float(np.linalg.norm(rel)))
+            log.mode.append(rec.mode)
+            log.j_psi.append(rec.j_psi)
+            log.thrust_n.append(rec.thrust_n)
+            log.yaw_rate_cmd.append(rec.yaw_rate_cmd_radps)
+            log.solve_time_s.append(rec.solve_time_s)
+            log.sigma.append(rec.sigma)
+            log.gamma.append(rec.gamma)
+            log.yaw.append(s.yaw)
+        plant.step(rec.thrust_n, rec.yaw_rate_cmd_radps, dt)
+    log.decision = pipeline.decision
+    log.k_d, log.k_s = pipeline.k_d, pipeline.k_s
+    log.counters = pipeline.counters
+    log.min_j_psi = pipeline.supervisor.min_j_psi
+    return log
