@@ -15,11 +15,13 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import rclpy
+import rclpy.utilities
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.utilities import try_shutdown
 
 from spiral_avoid.core.errors import ParameterError, SpiralAvoidError
 from spiral_avoid.core.params import COMMON, SCHEMA, ParamSpec, load_params, validate_value
@@ -116,6 +118,10 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
         except (NodeConfigError, SpiralAvoidError) as exc:
             print(f"[ERROR] {exc}", file=sys.stderr)
             return 2
+        except Exception:
+            if not rclpy.utilities.ok():  # interrupted while the node was being built
+                return 0
+            raise
         executor = MultiThreadedExecutor(num_threads=2) if multithreaded else SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
@@ -124,5 +130,5 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
     finally:
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
+        try_shutdown()
     return 0

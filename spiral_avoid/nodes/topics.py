@@ -31,7 +31,8 @@ class Topic:
 CAMERA_BEARING = Topic("/camera/bearing", "geometry_msgs/msg/Vector3Stamped", "camera (FRD)", "unit vector",
                        0.1, "quadrotor_sim", ("feature_ingest",))
 ATTITUDE = Topic("/vehicle/attitude", "sensor_msgs/msg/Imu", "base_link FRD w.r.t. NED", "quaternion, rad/s",
-                 0.02, "mavlink_bridge", ("feature_ingest", "avoidance_decision", "vpc_controller"))
+                 0.02, "mavlink_bridge",
+                 ("feature_ingest", "avoidance_decision", "vpc_controller", "resolution_supervisor"))
 VELOCITY = Topic("/vehicle/velocity", "geometry_msgs/msg/TwistStamped", "NED", "m/s",
                  0.02, "mavlink_bridge", ("vpc_controller", "resolution_supervisor"))
 POSE = Topic("/vehicle/pose", "geometry_msgs/msg/PoseStamped", "NED", "m, quaternion",

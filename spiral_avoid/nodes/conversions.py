@@ -1,0 +1,497 @@
+"""Message <-> plain value helpers shared by the nodes, and the health record each node reports.
+
+Every ``parse_*`` function checks its message completely (names, lengths, NaN/inf) and raises
+:class:`~spiral_avoid.core.errors.InvalidInputError` with a one-line reason, so a node turns any bad
+input into a counter and a throttled log line instead of a traceback. Builders never emit NaN.
+
+Attitude convention (``sensor_msgs/Imu`` on ``/vehicle/attitude``): ``orientation`` is the rotation
+of the body FRD frame w.r.t. NED, i.e. it maps body vectors to NED; its ZYX Euler angles are
+``R = Rz(yaw) Ry(pitch) Rx(roll)``. ``angular_velocity`` is the body (FRD) rate, rad/s.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import TwistStamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
+from rclpy.exceptions import ParameterException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu, JointState
+
+from spiral_avoid.core.angles import wrap
+from spiral_avoid.core.errors import InvalidInputError, ParameterError
+from spiral_avoid.core.params import ParamSpec, ParamValue, validate_value
+from spiral_avoid.core.rates import FeatureEstimate
+from spiral_avoid.nodes import topics
+from spiral_avoid.nodes.common import NodeConfigError, descriptor, stamp_to_s
+
+MIN_QUATERNION_NORM = 1e-6
+
+# --- time ------------------------------------------------------------------------------------------
+
+
+def time_msg(t: float) -> TimeMsg:
+    """Seconds -> builtin_interfaces/Time (``t`` >= 0)."""
+    ns = max(0, round(t * 1e9))
+    return TimeMsg(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def now_s(node: Node) -> float:
+    """The node clock's time in seconds (sim time when ``use_sim_time`` is set)."""
+    return float(node.get_clock().now().nanoseconds) * 1e-9
+
+
+def logger(node: Node) -> Any:
+    """``node.get_logger()`` (untyped in rclpy's stubs)."""
+    return node.get_logger()  # type: ignore[no-untyped-call]
+
+
+def age_ok(now: float, stamp: float, max_age_s: float, *, max_ahead_s: float = 0.0) -> bool:
+    """True when ``stamp`` lies in ``[now - max_age_s, now + max_ahead_s]`` (s)."""
+    return now - max_age_s <= stamp <= now + max_ahead_s
+
+
+# --- attitude --------------------------------------------------------------------------------------
+
+
+def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """ZYX Euler angles (rad) -> unit quaternion ``(x, y, z, w)`` of ``Rz(yaw) Ry(pitch) Rx(roll)``."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+        cr * cp * cy + sr * sp * sy,
+    )
+
+
+def euler_from_quaternion(x: float, y: float, z: float, w: float) -> tuple[float, float, float]:
+    """Quaternion (any non-zero norm) -> ZYX Euler angles ``(roll, pitch, yaw)``, rad; yaw in [-pi, pi]."""
+    if not all(math.isfinite(v) for v in (x, y, z, w)):
+        raise InvalidInputError(f"attitude quaternion has a non-finite component: {(x, y, z, w)!r}")
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if n < MIN_QUATERNION_NORM:
+        raise InvalidInputError(f"attitude quaternion has (near) zero norm {n:.3g}")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+@dataclass(frozen=True)
+class Attitude:
+    """One attitude sample: stamp (s), ZYX Euler angles (rad) and body yaw rate (rad/s, FRD)."""
+
+    t: float
+    roll: float
+    pitch: float
+    yaw: float
+    yaw_rate: float
+
+
+def parse_velocity(msg: TwistStamped) -> tuple[float, float]:
+    """VELOCITY (TwistStamped, NED) -> ``(stamp s, z_dot m/s down positive)``; raises on NaN/inf."""
+    v = msg.twist.linear
+    values = (float(v.x), float(v.y), float(v.z))
+    if not all(math.isfinite(c) for c in values):
+        raise InvalidInputError(f"velocity has a non-finite component: {values!r}")
+    return stamp_to_s(msg.header.stamp), values[2]
+
+
+def parse_attitude(msg: Imu) -> Attitude:
+    """ATTITUDE (Imu) -> :class:`Attitude`; raises :class:`InvalidInputError` on NaN/inf or a zero quaternion."""
+    q = msg.orientation
+    roll, pitch, yaw = euler_from_quaternion(float(q.x), float(q.y), float(q.z), float(q.w))
+    rate = float(msg.angular_velocity.z)
+    if not math.isfinite(rate):
+        raise InvalidInputError(f"attitude yaw rate is not finite: {rate!r}")
+    return Attitude(stamp_to_s(msg.header.stamp), roll, pitch, yaw, rate)
+
+
+class AttitudeBuffer:
+    """The last few attitude samples, to pair an image with the attitude nearest its stamp."""
+
+    def __init__(self, maxlen: int = 64) -> None:
+        self._samples: deque[Attitude] = deque(maxlen=maxlen)
+
+    def add(self, a: Attitude) -> None:
+        """Store a sample (samples older than the newest are kept in order of arrival)."""
+        self._samples.append(a)
+
+    @property
+    def latest(self) -> Attitude | None:
+        """The most recently received sample."""
+        return self._samples[-1] if self._samples else None
+
+    def nearest(self, t: float, max_gap_s: float) -> Attitude:
+        """The sample nearest ``t`` (s); raises :class:`InvalidInputError` if none is within ``max_gap_s``."""
+        if not self._samples:
+            raise InvalidInputError("no attitude received yet")
+        best = min(self._samples, key=lambda a: abs(a.t - t))
+        gap = abs(best.t - t)
+        if gap > max_gap_s:
+            raise InvalidInputError(f"nearest attitude is {gap:.3f} s away from t={t:.3f} s (limit {max_gap_s:.3f} s)")
+        return best
+
+
+# --- named vectors (JointState) -------------------------------------------------------------------
+
+
+def joint_state(
+    t: float,
+    names: Sequence[str],
+    position: Sequence[float],
+    *,
+    velocity: Sequence[float] = (),
+    effort: Sequence[float] = (),
+    frame_id: str = "",
+) -> JointState:
+    """A JointState named vector stamped ``t`` (s). Raises :class:`InvalidInputError` on non-finite values."""
+    values = [float(v) for v in (*position, *velocity, *effort)]
+    if not all(math.isfinite(v) for v in values):
+        raise InvalidInputError(f"refusing to publish non-finite values in {list(names)!r}: {values!r}")
+    if len(position) != len(names) or (velocity and len(velocity) != len(names)):
+        raise InvalidInputError(f"JointState {list(names)!r} needs {len(names)} values per field")
+    msg = JointState()
+    msg.header.stamp = time_msg(t)
+    msg.header.frame_id = frame_id
+    msg.name = list(names)
+    msg.position = [float(v) for v in position]
+    msg.velocity = [float(v) for v in velocity]
+    msg.effort = [float(v) for v in effort]
+    return msg
+
+
+def _finite(values: Iterable[float], what: str) -> list[float]:
+    out = [float(v) for v in values]
+    if not all(math.isfinite(v) for v in out):
+        raise InvalidInputError(f"{what} has a non-finite value: {out!r}")
+    return out
+
+
+def _check_names(msg: JointState, names: Sequence[str], what: str) -> None:
+    if list(msg.name[: len(names)]) != list(names):
+        raise InvalidInputError(f"{what}: expected names {list(names)!r}, got {list(msg.name)!r}")
+    if len(msg.position) != len(msg.name):
+        raise InvalidInputError(f"{what}: {len(msg.name)} names but {len(msg.position)} positions")
+
+
+@dataclass(frozen=True)
+class FeatureSample:
+    """FEATURES: stamp (s), features (rad), controller rates (rad/s), rate-filter readiness and frame
+    count, the decision filter's rates (rad/s; the controller rates when the message has none) and
+    its rate std (rad/s, NaN when absent)."""
+
+    t: float
+    sigma: float
+    gamma: float
+    sigma_dot: float
+    gamma_dot: float
+    ready: bool
+    frames: int
+    decision_sigma_dot: float
+    decision_gamma_dot: float
+    rate_std: float
+
+
+def features_msg(
+    t: float,
+    sigma: float,
+    gamma: float,
+    sigma_dot: float,
+    gamma_dot: float,
+    *,
+    ready: bool,
+    frames: int,
+    decision_rates: tuple[float, float] | None = None,
+    rate_std: float | None = None,
+) -> JointState:
+    """FEATURES: position [sigma, gamma], velocity [sigma_dot, gamma_dot], effort [ready 1/0, frames,
+    decision_sigma_dot, decision_gamma_dot, rate_std] (the last three only when ``decision_rates`` is given)."""
+    effort: tuple[float, ...] = (1.0 if ready else 0.0, float(frames))
+    if decision_rates is not None:
+        std = rate_std if rate_std is not None and math.isfinite(rate_std) else -1.0
+        effort += (float(decision_rates[0]), float(decision_rates[1]), std)
+    return joint_state(t, topics.FEATURE_NAMES, (sigma, gamma), velocity=(sigma_dot, gamma_dot), effort=effort)
+
+
+def features_msg_from_estimate(est: FeatureEstimate) -> JointState:
+    """FEATURES of a :class:`~spiral_avoid.core.rates.FeatureEstimate` (stamped ``est.t``), decision rates included."""
+    return features_msg(
+        est.t,
+        est.sigma,
+        est.gamma,
+        est.sigma_dot,
+        est.gamma_dot,
+        ready=est.ready,
+        frames=est.frames,
+        decision_rates=(est.decision_sigma_dot, est.decision_gamma_dot),
+        rate_std=est.rate_std,
+    )
+
+
+def parse_features(msg: JointState) -> FeatureSample:
+    """FEATURES -> :class:`FeatureSample`; raises :class:`InvalidInputError` when malformed or non-finite."""
+    _check_names(msg, topics.FEATURE_NAMES, "features")
+    if len(msg.velocity) != 2 or len(msg.effort) < 1:
+        raise InvalidInputError("features: need 2 velocities and effort[0] (ready flag)")
+    sigma, gamma = _finite(msg.position[:2], "features position")
+    sigma_dot, gamma_dot = _finite(msg.velocity[:2], "features velocity")
+    effort = _finite(msg.effort, "features effort")
+    if not 0.0 <= sigma <= math.pi:
+        raise InvalidInputError(f"features: sigma must lie in [0, pi], got {sigma!r}")
+    frames = int(effort[1]) if len(effort) > 1 else 0
+    d_sigma_dot, d_gamma_dot = (effort[2], effort[3]) if len(effort) > 3 else (sigma_dot, gamma_dot)
+    rate_std = effort[4] if len(effort) > 4 and effort[4] >= 0.0 else math.nan
+    return FeatureSample(
+        stamp_to_s(msg.header.stamp),
+        sigma,
+        wrap(gamma),
+        sigma_dot,
+        gamma_dot,
+        effort[0] >= 0.5,
+        frames,
+        d_sigma_dot,
+        d_gamma_dot,
+        rate_std,
+    )
+
+
+@dataclass(frozen=True)
+class Reference:
+    """REFERENCE: stamp = time of k_d (s), reference features and heading at k_d (rad)."""
+
+    t: float
+    sigma_ref: float
+    gamma_ref: float
+    psi_kd: float
+
+
+def parse_reference(msg: JointState) -> Reference:
+    """REFERENCE -> :class:`Reference`; raises :class:`InvalidInputError` when malformed or non-finite."""
+    _check_names(msg, topics.REFERENCE_NAMES, "reference")
+    sigma_ref, gamma_ref, psi_kd = _finite(msg.position[:3], "reference")
+    return Reference(stamp_to_s(msg.header.stamp), sigma_ref, gamma_ref, psi_kd)
+
+
+FALLBACK_FRAME = "fallback"
+"""``header.frame_id`` of a VPC_OUTPUT that came from the controller's bounded fallback."""
+
+
+def vpc_output_names(horizon: int) -> list[str]:
+    """VPC_OUTPUT names: thrust, yaw_rate, j_s, psi_0 .. psi_N."""
+    return [*topics.VPC_OUTPUT_FIXED, *(f"psi_{i}" for i in range(horizon + 1))]
+
+
+@dataclass(frozen=True)
+class VPCOutput:
+    """VPC_OUTPUT: stamp (s), u* = (thrust N, yaw-rate command rad/s), J_s*, predicted headings (rad)."""
+
+    t: float
+    thrust: float
+    yaw_rate: float
+    j_s: float
+    headings: tuple[float, ...]
+    fallback: bool
+
+
+def parse_vpc_output(msg: JointState) -> VPCOutput:
+    """VPC_OUTPUT -> :class:`VPCOutput`; raises :class:`InvalidInputError` when malformed or non-finite."""
+    _check_names(msg, topics.VPC_OUTPUT_FIXED, "vpc output")
+    if len(msg.position) < 4:
+        raise InvalidInputError("vpc output: no predicted headings")
+    values = _finite(msg.position, "vpc output")
+    return VPCOutput(
+        stamp_to_s(msg.header.stamp),
+        values[0],
+        values[1],
+        values[2],
+        tuple(values[3:]),
+        msg.header.frame_id == FALLBACK_FRAME,
+    )
+
+
+# --- parameters beyond the core schema --------------------------------------------------------------
+
+
+def declare_local_params(node: Node, specs: Mapping[str, tuple[ParamSpec, ParamValue]]) -> dict[str, Any]:
+    """Declare node-local parameters (not in the shared YAML) with descriptors and validated defaults.
+
+    ``specs`` maps each name to ``(spec, default)``. Raises :class:`NodeConfigError` naming the key
+    when an override has the wrong type or range; later sets are validated the same way.
+    """
+    values: dict[str, Any] = {}
+    for key, (spec, default) in specs.items():
+        try:
+            param = node.declare_parameter(key, default, descriptor(key, spec))
+            values[key] = validate_value(node.get_name(), key, param.value, spec)
+        except (ParameterException, ParameterError) as exc:
+            raise NodeConfigError(f"{node.get_name()}: parameter '{key}': {exc}") from exc
+
+    def on_set(params: list[Parameter]) -> SetParametersResult:
+        for p in params:
+            if p.name in specs:
+                try:
+                    validate_value("set_parameters", p.name, p.value, specs[p.name][0])
+                except ParameterError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(on_set)
+    return values
+
+
+DIAGNOSTICS_PERIOD_SPEC = ParamSpec("float", 0.01, 60.0, "s", "period of /diagnostics (wall clock)")
+
+
+# --- health and diagnostics -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """An input watched for freshness: max age (s, sim time) and whether its absence is a warning."""
+
+    max_age_s: float
+    required: bool = True
+
+
+class NodeHealth:
+    """Counters, input freshness and throttled logging of one node; publishes ``/diagnostics``.
+
+    Counters named ``rejected_*`` (bad input) and ``dropped_*`` (work skipped) raise the status to
+    WARN when they grew since the previous report; a required input that is stale or was never
+    received does too. The report runs on the wall (steady) clock, so it keeps reporting while the
+    sim is paused, which is exactly when staleness matters; its stamp and ages are node-clock time.
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        inputs: Mapping[str, InputSpec],
+        *,
+        period_s: float = 1.0,
+        log_period_s: float = 2.0,
+        callback_group: Any = None,
+    ) -> None:
+        self.node = node
+        self.inputs = dict(inputs)
+        self.log_period_s = log_period_s
+        self.counters: dict[str, int] = {}
+        self._info: dict[str, str] = {}
+        self._last_stamp: dict[str, float] = {}
+        self._last_log: dict[str, float] = {}
+        self._reported: dict[str, int] = {}
+        self._lock = threading.RLock()  # callbacks of several groups may update it concurrently
+        self._pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS.name, topics.qos_for(topics.DIAGNOSTICS))
+        self._timer = node.create_timer(
+            period_s, self.publish, callback_group=callback_group, clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
+
+    def count(self, key: str, n: int = 1) -> int:
+        """Add ``n`` to counter ``key``; returns the new value."""
+        with self._lock:
+            self.counters[key] = self.counters.get(key, 0) + n
+            return self.counters[key]
+
+    def info(self, **values: str) -> None:
+        """Set free-form key-values reported after the counters."""
+        with self._lock:
+            self._info.update(values)
+
+    def seen(self, name: str, stamp_s: float) -> None:
+        """Record that input ``name`` delivered a usable message stamped ``stamp_s`` (s)."""
+        with self._lock:
+            self._last_stamp[name] = stamp_s
+
+    def last_stamp(self, name: str) -> float | None:
+        """Stamp (s) of the last usable message of ``name``."""
+        return self._last_stamp.get(name)
+
+    def reject(self, key: str, reason: str) -> None:
+        """Count ``rejected_<key>`` and log ``reason`` (throttled per key)."""
+        n = self.count(f"rejected_{key}")
+        self._log(key, f"rejected input ({key}, {n} so far): {reason}", warn=True)
+
+    def drop(self, key: str, reason: str) -> None:
+        """Count ``dropped_<key>`` (work not done, e.g. nothing published this tick) and warn (throttled)."""
+        n = self.count(f"dropped_{key}")
+        self._log(key, f"{reason} ({key}, {n} so far)", warn=True)
+
+    def note(self, key: str, text: str) -> None:
+        """Count ``key`` for an expected, harmless event (e.g. idle before k_d) and log it at info, throttled."""
+        n = self.count(key)
+        self._log(key, f"{text} ({key}, {n} so far)", warn=False)
+
+    def _log(self, key: str, text: str, *, warn: bool) -> None:
+        now = time.monotonic()
+        if now - self._last_log.get(key, -math.inf) < self.log_period_s:
+            return
+        self._last_log[key] = now
+        log = logger(self.node)
+        if warn:
+            log.warning(text)
+        else:
+            log.info(text)
+
+    def status(self) -> DiagnosticStatus:
+        """The node's DiagnosticStatus now: counters, input ages (s, node clock) and a summary."""
+        now = now_s(self.node)
+        problems: list[str] = []
+        values: list[KeyValue] = []
+        for name, spec in self.inputs.items():
+            stamp = self._last_stamp.get(name)
+            if stamp is None:
+                values.append(KeyValue(key=f"age_{name}_s", value="never"))
+                if spec.required:
+                    problems.append(f"{name} never received")
+                continue
+            age = now - stamp
+            values.append(KeyValue(key=f"age_{name}_s", value=f"{age:.3f}"))
+            fresh = age <= spec.max_age_s
+            values.append(KeyValue(key=f"fresh_{name}", value=str(fresh).lower()))
+            if spec.required and not fresh:
+                problems.append(f"{name} stale ({age:.2f} s)")
+        grown = [
+            k
+            for k, v in self.counters.items()
+            if k.startswith(("rejected_", "dropped_")) and v > self._reported.get(k, 0)
+        ]
+        if grown:
+            problems.append("new " + ", ".join(f"{k}={self.counters[k]}" for k in grown))
+        values.extend(KeyValue(key=k, value=str(v)) for k, v in sorted(self.counters.items()))
+        values.extend(KeyValue(key=k, value=v) for k, v in self._info.items())
+        st = DiagnosticStatus()
+        st.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
+        st.name = self.node.get_name()
+        st.hardware_id = "spiral_avoid"
+        st.message = "; ".join(problems) if problems else "ok"
+        st.values = values
+        return st
+
+    def publish(self) -> None:
+        """Publish one DiagnosticArray with this node's status."""
+        try:
+            with self._lock:
+                st = self.status()
+                self._reported = dict(self.counters)
+            arr = DiagnosticArray()
+            arr.header.stamp = self.node.get_clock().now().to_msg()
+            arr.status = [st]
+            self._pub.publish(arr)
+        except Exception as exc:  # diagnostics must never take the node down
+            self._log("diagnostics", f"cannot publish diagnostics: {exc}", warn=True)

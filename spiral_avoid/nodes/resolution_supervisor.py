@@ -1,0 +1,267 @@
+"""``resolution_supervisor``: J_psi* (eqs. 32-33) and the regular/avoidance/regular switch (34-36).
+
+Subscribes ``/avoidance/reference`` (latched ``JointState``; its stamp is the time of k_d and
+``psi_kd`` its third value: ``detect(k_d = round(stamp / T_s), psi_kd)`` at the first tick with
+``k >= k_d``, so eq. (34) holds even if the reference arrives early), ``/vpc/output``
+(``JointState`` [F, Omega, J_s*, psi_0..psi_N]) and ``/vehicle/velocity`` (``TwistStamped``,
+NED, ``twist.linear.z`` = z_dot down positive, for regular control). A timer of period
+``control_period_s`` on the node clock steps :class:`~spiral_avoid.core.supervisor.ResolutionSupervisor`
+at ``k = round(now / T_s)``: with the latest VPC output when it is fresh (stamp within
+``vpc_output_max_age_s`` of now) and not marked ``"fallback"``, otherwise without it, in which case
+the core falls back to regular control for that step (mode kept). Published each tick:
+
+- ``/setpoint/active`` (``sensor_msgs/JointState``): ``name`` ``["thrust", "yaw_rate"]``,
+  ``position`` [F (N), Omega (rad/s)], ``header.frame_id`` = ``"vpc"`` when the VPC command is
+  active, ``"regular"`` when regular control (hold heading and altitude) is;
+- ``/supervisor/j_psi`` (``std_msgs/Float64``): J_psi*, only while it is defined and finite
+  (avoiding, with a fresh VPC output) since NaN never goes on the wire;
+- ``/supervisor/mode`` (``std_msgs/String``, latched): ``regular`` | ``avoiding`` | ``resolved``, at
+  start and on every change.
+
+The VPC's Q (for L = max Q), thrust bounds and yaw-rate command bound are declared here too, with
+the ``vpc_controller`` defaults, so one parameter file configures both; VPC commands are clamped to
+those bounds (counted as ``clamped_vpc_commands``) before they become the active setpoint.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from typing import Any
+
+from geometry_msgs.msg import TwistStamped
+from rclpy.node import Node
+from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import Float64, String
+
+from spiral_avoid.core.angles import wrap
+from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.params import SCHEMA, ParamSpec, load_params
+from spiral_avoid.core.supervisor import Mode, ResolutionSupervisor, SupervisorConfig, SupervisorOutput
+from spiral_avoid.nodes import topics
+from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
+from spiral_avoid.nodes.conversions import (
+    DIAGNOSTICS_PERIOD_SPEC,
+    Attitude,
+    InputSpec,
+    NodeHealth,
+    Reference,
+    VPCOutput,
+    age_ok,
+    declare_local_params,
+    joint_state,
+    logger,
+    now_s,
+    parse_attitude,
+    parse_reference,
+    parse_velocity,
+    parse_vpc_output,
+)
+
+NODE_NAME = "resolution_supervisor"
+VPC_KEYS = ("q_weights", "thrust_min_n", "thrust_max_n", "yaw_rate_cmd_max_radps")
+SOURCE_VPC = "vpc"
+SOURCE_REGULAR = "regular"
+
+
+class ResolutionSupervisorNode(Node):
+    """The resolution supervisor as a node; ``kwargs`` go to :class:`rclpy.node.Node`."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self.params = declare_node_params(self, NODE_NAME)
+        self.period_s = float(self.params["control_period_s"])
+        vpc_defaults = load_params()["vpc_controller"]
+        local = declare_local_params(
+            self,
+            {
+                **{key: (SCHEMA["vpc_controller"][key], vpc_defaults[key]) for key in VPC_KEYS},
+                "vpc_output_max_age_s": (
+                    ParamSpec("float", 0.0, 10.0, "s", "VPC outputs older than this (node clock) are not used"),
+                    3.0 * self.period_s,
+                ),
+                "attitude_max_age_s": (
+                    ParamSpec("float", 0.0, 10.0, "s", "older attitude is not used by regular control's heading hold"),
+                    0.1,
+                ),
+                "velocity_max_age_s": (
+                    ParamSpec("float", 0.0, 10.0, "s", "older velocity is not used by regular control"),
+                    0.1,
+                ),
+                "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
+            },
+        )
+        self.vpc_params = {key: local[key] for key in VPC_KEYS}
+        if float(local["thrust_min_n"]) >= float(local["thrust_max_n"]):
+            raise NodeConfigError(f"{NODE_NAME}: 'thrust_min_n' must be < 'thrust_max_n'")
+        self.vpc_output_max_age_s = float(local["vpc_output_max_age_s"])
+        self.velocity_max_age_s = float(local["velocity_max_age_s"])
+        self.attitude_max_age_s = float(local["attitude_max_age_s"])
+        self.yaw_rate_cmd_max = float(local["yaw_rate_cmd_max_radps"])
+        self.cfg = SupervisorConfig.from_params(self.params, self.vpc_params)
+        self.supervisor = ResolutionSupervisor(self.cfg, dt=self.period_s)
+        self.reference: Reference | None = None
+        self.k_d: int | None = None  # from the reference; the supervisor is told at the first tick k >= k_d
+        self.vpc_output: VPCOutput | None = None
+        self.velocity: tuple[float, float] | None = None
+        self.attitude: Attitude | None = None
+        self.last_output: SupervisorOutput | None = None
+        self.last_source = ""
+        self._published_mode: Mode | None = None
+
+        self.health = NodeHealth(
+            self,
+            {
+                "velocity": InputSpec(self.velocity_max_age_s, required=True),
+                "attitude": InputSpec(self.attitude_max_age_s, required=True),
+                "vpc_output": InputSpec(self.vpc_output_max_age_s, required=False),
+                "reference": InputSpec(math.inf, required=False),
+            },
+            period_s=float(local["diagnostics_period_s"]),
+        )
+        self.setpoint_pub = self.create_publisher(JointState, topics.SETPOINT.name, topics.qos_for(topics.SETPOINT))
+        self.j_psi_pub = self.create_publisher(Float64, topics.J_PSI.name, topics.qos_for(topics.J_PSI))
+        self.mode_pub = self.create_publisher(String, topics.MODE.name, topics.qos_for(topics.MODE))
+        self.create_subscription(JointState, topics.REFERENCE.name, self.on_reference, topics.qos_for(topics.REFERENCE))
+        self.create_subscription(
+            JointState, topics.VPC_OUTPUT.name, self.on_vpc_output, topics.qos_for(topics.VPC_OUTPUT)
+        )
+        self.create_subscription(TwistStamped, topics.VELOCITY.name, self.on_velocity, topics.qos_for(topics.VELOCITY))
+        self.create_subscription(Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE))
+        self._publish_mode(self.supervisor.mode)
+        self.timer = self.create_timer(self.period_s, self.on_tick)
+
+    # --- inputs ----------------------------------------------------------------------------------
+
+    def on_reference(self, msg: JointState) -> None:
+        """First detection: k_d from the reference stamp, psi_kd from its values."""
+        try:
+            ref = parse_reference(msg)
+        except InvalidInputError as exc:
+            self.health.reject("reference", str(exc))
+            return
+        self.health.seen("reference", ref.t)
+        if self.reference is not None:
+            if ref != self.reference:
+                self.health.reject("second_reference", "a different reference after k_d is ignored")
+            return
+        self.reference = ref
+        self.k_d = round(ref.t / self.period_s)
+        self.health.info(k_d=str(self.k_d), psi_kd=repr(ref.psi_kd))
+        logger(self).info(f"first detection: k_d={self.k_d} (t={ref.t:.3f} s), psi_kd={ref.psi_kd:.4f} rad")
+
+    def on_vpc_output(self, msg: JointState) -> None:
+        """Store the latest VPC output."""
+        try:
+            self.vpc_output = parse_vpc_output(msg)
+        except InvalidInputError as exc:
+            self.health.reject("vpc_output", str(exc))
+            return
+        self.health.seen("vpc_output", self.vpc_output.t)
+
+    def on_attitude(self, msg: Imu) -> None:
+        """Store the latest attitude (heading for regular control's heading hold)."""
+        try:
+            self.attitude = parse_attitude(msg)
+        except InvalidInputError as exc:
+            self.health.reject("attitude", str(exc))
+            return
+        self.health.seen("attitude", self.attitude.t)
+
+    def on_velocity(self, msg: TwistStamped) -> None:
+        """Store the latest vertical speed."""
+        try:
+            self.velocity = parse_velocity(msg)
+        except InvalidInputError as exc:
+            self.health.reject("velocity", str(exc))
+            return
+        self.health.seen("velocity", self.velocity[0])
+
+    # --- supervision -----------------------------------------------------------------------------
+
+    def on_tick(self) -> None:
+        """One control period."""
+        try:
+            self._tick()
+        except Exception as exc:  # the supervisor must survive anything
+            self.health.drop("internal_error", f"supervisor tick failed: {type(exc).__name__}: {exc}")
+
+    def _tick(self) -> None:
+        now = now_s(self)
+        k = round(now / self.period_s)
+        sup = self.supervisor
+        if sup.k_d is None and self.k_d is not None and self.reference is not None and k >= self.k_d:
+            sup.detect(self.k_d, self.reference.psi_kd)  # eq. (34): regular control for k < k_d
+        z_dot = math.nan
+        vel = self.velocity
+        if vel is not None and age_ok(now, vel[0], self.velocity_max_age_s, max_ahead_s=self.period_s):
+            z_dot = vel[1]
+        else:
+            self.health.drop("stale_velocity", f"velocity stale or missing at t={now:.3f} s: regular thrust = m g")
+        psi: float | None = None
+        att = self.attitude
+        if att is not None and age_ok(now, att.t, self.attitude_max_age_s, max_ahead_s=self.period_s):
+            psi = wrap(att.yaw)
+        else:
+            self.health.drop("stale_attitude", f"attitude stale or missing at t={now:.3f} s: no heading hold")
+        out = self.vpc_output
+        use_vpc = (
+            sup.mode is Mode.AVOIDING
+            and out is not None
+            and not out.fallback
+            and age_ok(now, out.t, self.vpc_output_max_age_s, max_ahead_s=self.period_s)
+        )
+        if use_vpc and out is not None:
+            res = sup.step(
+                k,
+                z_dot,
+                j_s=out.j_s,
+                predicted_headings=out.headings,
+                vpc_u=self._bounded(out.thrust, out.yaw_rate),
+                vpc_ok=True,
+                psi=psi,
+            )
+            source = SOURCE_VPC if res.mode is Mode.AVOIDING and not res.note else SOURCE_REGULAR
+        else:
+            if sup.mode is Mode.AVOIDING:
+                why = "a fallback" if out is not None and out.fallback else "stale or missing"
+                self.health.drop("stale_vpc_output", f"VPC output {why} at t={now:.3f} s: regular control")
+            res = sup.step(k, z_dot, psi=psi)
+            source = SOURCE_REGULAR
+        if res.note:
+            self.health.info(last_note=res.note)
+        sp = joint_state(now, topics.SETPOINT_NAMES, (res.thrust_n, res.yaw_rate_cmd_radps), frame_id=source)
+        self.setpoint_pub.publish(sp)
+        self.health.count(f"setpoints_{source}")
+        if math.isfinite(res.j_psi):
+            self.j_psi_pub.publish(Float64(data=float(res.j_psi)))
+        if res.switched:
+            logger(self).info(
+                f"resolved at k_s={sup.k_s} (t={now:.3f} s): J_psi*={res.j_psi:.4f} <= epsilon={self.cfg.epsilon}"
+            )
+            self.health.info(k_s=str(sup.k_s))
+        if res.mode is not self._published_mode:
+            self._publish_mode(res.mode)
+        self.last_output, self.last_source = res, source
+
+    def _bounded(self, thrust: float, yaw_rate: float) -> tuple[float, float]:
+        f = min(self.cfg.thrust_max_n, max(self.cfg.thrust_min_n, thrust))
+        w = min(self.yaw_rate_cmd_max, max(-self.yaw_rate_cmd_max, yaw_rate))
+        if abs(f - thrust) > 1e-6 or abs(w - yaw_rate) > 1e-6:
+            self.health.count("clamped_vpc_commands")
+        return f, w
+
+    def _publish_mode(self, mode: Mode) -> None:
+        self.mode_pub.publish(String(data=mode.value))
+        self._published_mode = mode
+        self.health.info(mode=mode.value)
+        logger(self).info(f"mode: {mode.value}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ros2 run spiral_avoid resolution_supervisor``."""
+    return run_node(ResolutionSupervisorNode, argv=argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,281 @@
+"""``vpc_controller``: the spherical visual predictive controller at the control rate.
+
+Subscribes ``/avoidance/reference`` (latched ``JointState`` [sigma*, gamma*, psi_kd]),
+``/avoidance/features`` (``JointState`` [sigma, gamma] + rates), ``/vehicle/attitude``
+(``sensor_msgs/Imu``: ZYX yaw -> psi, ``angular_velocity.z`` (FRD) -> omega) and
+``/vehicle/velocity`` (``geometry_msgs/TwistStamped``, NED: ``twist.linear.z`` -> z_dot, down
+positive). A timer of period ``control_period_s`` on the node clock (sim time with
+``use_sim_time``) runs in its own mutually exclusive callback group, the subscriptions in another,
+so under a multi-threaded executor input callbacks never wait for a solve.
+
+Executor: ``main`` spins a *single-threaded* executor unless ``--multithreaded`` is given. Measured
+in the full graph on the 2-core development VM (same encounter, 25 s): rclpy's
+MultiThreadedExecutor lost 28-48 % of the 40 Hz ticks (GIL hand-offs between its threads take up to
+the 5 ms switch interval, and a sim-time timer that falls a period behind skips it), so the
+supervisor flew regular control on 25-40 % of the avoidance steps, at 3-6x the CPU; the
+single-threaded executor lost none (median solve 0.4 ms, so nothing waits long for it).
+``--multithreaded`` also shortens the interpreter's switch interval to 0.2 ms, which recovers the
+ticks at about twice the single-threaded CPU.
+
+Each tick, once a reference exists and the features (within ``features_max_age_s`` of now), the
+attitude and the velocity (within ``state_max_age_s``) are fresh, the features are predicted to
+now (``sigma + sigma_dot dt`` clamped to [0, pi], ``gamma + gamma_dot dt`` wrapped), the state
+``x = [z_dot, psi, omega, sigma, gamma]`` is formed and the VPC stepped. Published, stamped with
+the tick's time:
+
+- ``/vpc/output`` (``sensor_msgs/JointState``): ``name`` ``["thrust", "yaw_rate", "j_s", "psi_0",
+  ..., "psi_N"]``, ``position`` [F (N), Omega (rad/s), J_s*, predicted headings psi_0..psi_N (rad)].
+  ``header.frame_id`` is ``"fallback"`` when the command is the controller's bounded fallback (no
+  solution this step) or the features' rate filter is not warmed up; consumers must not use it as a
+  VPC command then. J_s* of a fallback is the paper cost (27)-(28) of the fallback roll-out, so the
+  message never carries NaN.
+- ``/vpc/solve_time`` (``std_msgs/Float64``): wall time of the VPC step, s.
+
+Without a reference (before k_d) or with stale inputs nothing is published; the tick is counted
+(``ticks_without_reference``, ``dropped_stale_*``) and logged (throttled).
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import sys
+from collections import deque
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import TwistStamped
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import Float64
+
+from spiral_avoid.core.angles import wrap
+from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.params import ParamSpec
+from spiral_avoid.core.vpc import SphericalVPC, VPCResult
+from spiral_avoid.core.vpc_model import VPCConfig, paper_cost
+from spiral_avoid.nodes import topics
+from spiral_avoid.nodes.common import declare_node_params, run_node
+from spiral_avoid.nodes.conversions import (
+    DIAGNOSTICS_PERIOD_SPEC,
+    FALLBACK_FRAME,
+    Attitude,
+    FeatureSample,
+    InputSpec,
+    NodeHealth,
+    Reference,
+    age_ok,
+    declare_local_params,
+    joint_state,
+    logger,
+    now_s,
+    parse_attitude,
+    parse_features,
+    parse_reference,
+    parse_velocity,
+    vpc_output_names,
+)
+
+NODE_NAME = "vpc_controller"
+SOLVE_TIME_WINDOW = 400  # solves kept for the min/median/max in /diagnostics (10 s at 40 Hz)
+
+
+def predict_features(f: FeatureSample, t: float) -> tuple[float, float]:
+    """Features of ``f`` extrapolated with their rates to time ``t`` (s): (sigma in [0, pi], gamma wrapped)."""
+    dt = max(0.0, t - f.t)
+    sigma = min(math.pi, max(0.0, f.sigma + f.sigma_dot * dt))
+    return sigma, wrap(f.gamma + f.gamma_dot * dt)
+
+
+class VPCControllerNode(Node):
+    """The VPC stage as a node; ``kwargs`` go to :class:`rclpy.node.Node` (context, overrides)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self.params = declare_node_params(self, NODE_NAME)
+        image_period = float(self.params["image_period_s"])
+        self.period_s = float(self.params["control_period_s"])
+        local = declare_local_params(
+            self,
+            {
+                "features_max_age_s": (
+                    ParamSpec("float", 0.0, 60.0, "s", "features older than this (node clock) stop the output"),
+                    2.0 * image_period,
+                ),
+                "state_max_age_s": (
+                    ParamSpec("float", 0.0, 60.0, "s", "attitude/velocity older than this stop the output"),
+                    0.1,
+                ),
+                "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
+            },
+        )
+        self.features_max_age_s = float(local["features_max_age_s"])
+        self.state_max_age_s = float(local["state_max_age_s"])
+        self.cfg = VPCConfig.from_params(self.params)
+        self.vpc = SphericalVPC(self.cfg)
+        self.names = vpc_output_names(self.cfg.horizon)
+        # Latest inputs; written by the input group, read by the control group (whole-object swaps).
+        self.reference: Reference | None = None
+        self.features: FeatureSample | None = None
+        self.attitude: Attitude | None = None
+        self.velocity: tuple[float, float] | None = None
+        self._used_reference: Reference | None = None  # the reference the warm start belongs to
+        self.solve_times: deque[float] = deque(maxlen=SOLVE_TIME_WINDOW)
+
+        self.control_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
+        self.input_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
+        self.health = NodeHealth(
+            self,
+            {
+                "attitude": InputSpec(self.state_max_age_s, required=True),
+                "velocity": InputSpec(self.state_max_age_s, required=True),
+                "features": InputSpec(self.features_max_age_s, required=False),
+                "reference": InputSpec(math.inf, required=False),
+            },
+            period_s=float(local["diagnostics_period_s"]),
+            callback_group=self.input_group,
+        )
+        self.out_pub = self.create_publisher(JointState, topics.VPC_OUTPUT.name, topics.qos_for(topics.VPC_OUTPUT))
+        self.time_pub = self.create_publisher(
+            Float64, topics.VPC_SOLVE_TIME.name, topics.qos_for(topics.VPC_SOLVE_TIME)
+        )
+        g = self.input_group
+        self.create_subscription(
+            JointState, topics.REFERENCE.name, self.on_reference, topics.qos_for(topics.REFERENCE), callback_group=g
+        )
+        self.create_subscription(
+            JointState, topics.FEATURES.name, self.on_features, topics.qos_for(topics.FEATURES), callback_group=g
+        )
+        self.create_subscription(
+            Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE), callback_group=g
+        )
+        self.create_subscription(
+            TwistStamped, topics.VELOCITY.name, self.on_velocity, topics.qos_for(topics.VELOCITY), callback_group=g
+        )
+        self.timer = self.create_timer(self.period_s, self.on_tick, callback_group=self.control_group)
+
+    # --- inputs ----------------------------------------------------------------------------------
+
+    def on_reference(self, msg: JointState) -> None:
+        """Store the reference s* (a new one resets the controller's warm start)."""
+        try:
+            ref = parse_reference(msg)
+        except InvalidInputError as exc:
+            self.health.reject("reference", str(exc))
+            return
+        if self.reference is not None and ref != self.reference:
+            logger(self).warning("reference changed: resetting the controller")
+        if ref != self.reference:
+            self.reference = ref
+            logger(self).info(
+                f"reference at t={ref.t:.3f} s: sigma*={math.degrees(ref.sigma_ref):.1f} deg, "
+                f"gamma*={math.degrees(ref.gamma_ref):.1f} deg"
+            )
+        self.health.seen("reference", ref.t)
+
+    def on_features(self, msg: JointState) -> None:
+        """Store the latest features."""
+        try:
+            self.features = parse_features(msg)
+        except InvalidInputError as exc:
+            self.health.reject("features", str(exc))
+            return
+        self.health.seen("features", self.features.t)
+
+    def on_attitude(self, msg: Imu) -> None:
+        """Store the latest attitude (heading and yaw rate)."""
+        try:
+            self.attitude = parse_attitude(msg)
+        except InvalidInputError as exc:
+            self.health.reject("attitude", str(exc))
+            return
+        self.health.seen("attitude", self.attitude.t)
+
+    def on_velocity(self, msg: TwistStamped) -> None:
+        """Store the latest vertical speed."""
+        try:
+            self.velocity = parse_velocity(msg)
+        except InvalidInputError as exc:
+            self.health.reject("velocity", str(exc))
+            return
+        self.health.seen("velocity", self.velocity[0])
+
+    # --- control ---------------------------------------------------------------------------------
+
+    def on_tick(self) -> None:
+        """One control period."""
+        try:
+            self._tick()
+        except Exception as exc:  # the control loop must survive anything
+            self.health.drop("internal_error", f"control tick failed: {type(exc).__name__}: {exc}")
+
+    def _tick(self) -> None:
+        now = now_s(self)
+        ref, f, att, vel = self.reference, self.features, self.attitude, self.velocity
+        if ref is None:
+            self.health.note("ticks_without_reference", "no reference yet: no VPC output")
+            return
+        if f is None or not age_ok(now, f.t, self.features_max_age_s, max_ahead_s=self.period_s):
+            self.health.drop("stale_features", f"features stale or missing at t={now:.3f} s: no VPC output")
+            return
+        if att is None or not age_ok(now, att.t, self.state_max_age_s, max_ahead_s=self.period_s):
+            self.health.drop("stale_attitude", f"attitude stale or missing at t={now:.3f} s: no VPC output")
+            return
+        if vel is None or not age_ok(now, vel[0], self.state_max_age_s, max_ahead_s=self.period_s):
+            self.health.drop("stale_velocity", f"velocity stale or missing at t={now:.3f} s: no VPC output")
+            return
+        if self._used_reference is not ref:  # a new reference: no warm start from the old one
+            self.vpc.reset()
+            self._used_reference = ref
+        sigma, gamma = predict_features(f, now)
+        x = np.array([vel[1], wrap(att.yaw), att.yaw_rate, sigma, gamma])
+        s_ref = (ref.sigma_ref, ref.gamma_ref)
+        res = self.vpc.step(x, s_ref)
+        self._publish(now, res, s_ref, ready=f.ready)
+
+    def _publish(self, now: float, res: VPCResult, s_ref: tuple[float, float], *, ready: bool) -> None:
+        fallback = res.fallback or not ready
+        if res.fallback:
+            self.health.count("vpc_fallbacks")
+            self.health.info(last_fallback_reason=res.reason)
+        elif not ready:
+            self.health.count("features_not_ready")
+        cost = res.cost
+        if not math.isfinite(cost):
+            cost = paper_cost(res.predicted_states, res.predicted_controls, s_ref, self.cfg)
+        values = [float(res.u[0]), float(res.u[1]), float(cost), *(float(v) for v in res.predicted_states[:, 1])]
+        try:
+            msg = joint_state(now, self.names, values, frame_id=FALLBACK_FRAME if fallback else "")
+        except InvalidInputError as exc:
+            self.health.drop("nonfinite_output", f"VPC output not published: {exc}")
+            return
+        self.out_pub.publish(msg)
+        self.time_pub.publish(Float64(data=float(res.stats.wall_time_s)))
+        self.health.count("outputs_published")
+        self.solve_times.append(res.stats.wall_time_s)
+        st = self.solve_times
+        self.health.info(
+            solve_time_ms_min=f"{1e3 * min(st):.3f}",
+            solve_time_ms_median=f"{1e3 * statistics.median(st):.3f}",
+            solve_time_ms_max=f"{1e3 * max(st):.3f}",
+        )
+
+
+MULTITHREADED_FLAG = "--multithreaded"
+MULTITHREADED_SWITCH_INTERVAL_S = 2e-4
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ros2 run spiral_avoid vpc_controller [--multithreaded] [--ros-args ...]``."""
+    args = list(sys.argv if argv is None else argv)
+    ros_at = args.index("--ros-args") if "--ros-args" in args else len(args)
+    multithreaded = MULTITHREADED_FLAG in args[:ros_at]
+    if multithreaded:
+        args.remove(MULTITHREADED_FLAG)
+        sys.setswitchinterval(MULTITHREADED_SWITCH_INTERVAL_S)
+    return run_node(VPCControllerNode, multithreaded=multithreaded, argv=args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,176 @@
+"""Node test of ``feature_ingest``: de-rotation, rate convergence, rejection of bad input."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from node_harness import Harness, counter, sim_time_overrides, stamp_s, start_and_interrupt
+from numpy.typing import NDArray
+from sensor_msgs.msg import JointState
+
+from spiral_avoid.nodes import topics
+from spiral_avoid.nodes.conversions import euler_from_quaternion, quaternion_from_euler
+from spiral_avoid.nodes.feature_ingest import FeatureIngestNode
+
+NAME = "feature_ingest"
+Rig = tuple[Harness, FeatureIngestNode, list[JointState], list[DiagnosticArray]]
+
+
+def rx(a: float) -> NDArray[np.float64]:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=float)
+
+
+def ry(a: float) -> NDArray[np.float64]:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=float)
+
+
+def rz(a: float) -> NDArray[np.float64]:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=float)
+
+
+def camera_bearing(sigma: float, gamma: float, roll: float, pitch: float, yaw: float) -> NDArray[np.float64]:
+    """Bearing in the (body = camera) frame of an object at level-frame features (sigma, gamma).
+
+    Written independently of the core: body -> NED is Rz(yaw) Ry(pitch) Rx(roll); the level frame
+    is NED rotated by the yaw only.
+    """
+    p_level = np.array([math.sin(sigma) * math.cos(gamma), math.sin(sigma) * math.sin(gamma), math.cos(sigma)])
+    p_ned = rz(yaw) @ p_level
+    return np.asarray((rz(yaw) @ ry(pitch) @ rx(roll)).T @ p_ned, dtype=float)
+
+
+def quat_rotate(q: tuple[float, float, float, float], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotate ``v`` by the unit quaternion ``q`` = (x, y, z, w) with Hamilton products."""
+    x, y, z, w = q
+    u = np.array([x, y, z])
+    return np.asarray(v + 2.0 * np.cross(u, np.cross(u, v) + w * v), dtype=float)
+
+
+def test_quaternion_convention_is_body_to_ned_zyx() -> None:
+    roll, pitch, yaw = 0.3, -0.2, 2.5
+    q = quaternion_from_euler(roll, pitch, yaw)
+    R = rz(yaw) @ ry(pitch) @ rx(roll)
+    for v in np.eye(3):
+        assert np.allclose(quat_rotate(q, v), R @ v, atol=1e-12)
+    assert np.allclose(euler_from_quaternion(*q), (roll, pitch, yaw), atol=1e-12)
+    # any norm is accepted, the sign of q does not matter
+    assert np.allclose(euler_from_quaternion(*(-2.0 * c for c in q)), (roll, pitch, yaw), atol=1e-12)
+
+
+@pytest.fixture
+def rig() -> Iterator[Rig]:
+    with Harness() as h:
+        node = FeatureIngestNode(context=h.context, parameter_overrides=sim_time_overrides(diagnostics_period_s=0.05))
+        h.add(node)
+        feats = h.collect(topics.FEATURES, JointState)
+        diags = h.collect(topics.DIAGNOSTICS, DiagnosticArray)
+        yield h, node, feats, diags
+
+
+def send_frame(
+    h: Harness,
+    node: FeatureIngestNode,
+    t: float,
+    bearing: NDArray[np.float64] | list[float],
+    roll: float,
+    pitch: float,
+    yaw: float,
+) -> None:
+    """Advance sim time to ``t``, publish the attitude and (once the node has it) the bearing."""
+    h.set_time(t, wait_for=[node])
+    h.publish_attitude(t, roll, pitch, yaw)
+    assert h.spin_until(lambda: node.attitudes.latest is not None and node.attitudes.latest.t == pytest.approx(t))
+    h.publish_bearing(t, bearing)
+
+
+def test_bearing_from_rolled_and_pitched_body_is_derotated(rig: Rig) -> None:
+    h, node, feats, _ = rig
+    sigma0, gamma0 = 1.2, 0.8  # object 21 deg below the horizon, 46 deg to the right
+    attitudes = [(0.35, -0.25, 0.7), (-0.3, 0.2, -2.0), (0.1, 0.4, 3.0), (0.0, 0.0, 0.0)]
+    for i, (roll, pitch, yaw) in enumerate(attitudes):
+        t = 20.0 + 0.1 * i
+        send_frame(h, node, t, camera_bearing(sigma0, gamma0, roll, pitch, yaw), roll, pitch, yaw)
+        assert h.spin_until(lambda n=i + 1: len(feats) >= n), f"frame {i} not published"
+        msg = feats[-1]
+        assert list(msg.name) == ["sigma", "gamma"]
+        assert stamp_s(msg.header.stamp) == pytest.approx(t, abs=1e-9)
+        # the raw camera-frame features differ a lot from the level ones ...
+        raw_sigma = math.acos(camera_bearing(sigma0, gamma0, roll, pitch, yaw)[2])
+        if i < 3:
+            assert abs(raw_sigma - sigma0) > 0.05
+        # ... the published ones do not
+        assert msg.position[0] == pytest.approx(sigma0, abs=1e-6)
+        assert msg.position[1] == pytest.approx(gamma0, abs=1e-6)
+        assert msg.velocity[0] == pytest.approx(0.0, abs=1e-6)
+        assert msg.velocity[1] == pytest.approx(0.0, abs=1e-6)
+        assert msg.effort[1] == i + 1
+
+
+def test_rates_converge_for_a_moving_target(rig: Rig) -> None:
+    h, node, feats, _ = rig
+    sigma_dot, gamma_dot = 0.03, -0.05  # rad/s in the level frame
+    n = 40
+    for i in range(n):
+        t = 5.0 + 0.1 * i
+        roll, pitch = 0.2 * math.sin(0.7 * i), 0.1 * math.cos(0.5 * i)  # the body wobbles
+        b = camera_bearing(1.3 + sigma_dot * (t - 5.0), 0.4 + gamma_dot * (t - 5.0), roll, pitch, 0.3)
+        send_frame(h, node, t, b, roll, pitch, 0.3)
+        assert h.spin_until(lambda k=i + 1: len(feats) >= k)
+    ready = [m.effort[0] for m in feats]
+    min_frames = int(node.params["min_frames_for_rate"])
+    first = ready.index(1.0)  # ready once warmed up and the decision rates are certain enough ...
+    assert first >= min_frames - 1
+    assert ready == [0.0] * first + [1.0] * (n - first)  # ... and it stays ready
+    assert all(len(m.effort) == 5 for m in feats)
+    assert feats[first].effort[4] <= float(node.params["ready_rate_std_radps"]) < feats[first - 1].effort[4]
+    last = feats[-1]
+    t_end = 0.1 * (n - 1)
+    assert last.position[0] == pytest.approx(1.3 + sigma_dot * t_end, abs=1e-3)
+    assert last.position[1] == pytest.approx(0.4 + gamma_dot * t_end, abs=1e-3)
+    assert last.velocity[0] == pytest.approx(sigma_dot, abs=2e-3)
+    assert last.velocity[1] == pytest.approx(gamma_dot, abs=2e-3)
+    assert last.effort[2] == pytest.approx(sigma_dot, abs=2e-3)  # the decision filter's rates too
+    assert last.effort[3] == pytest.approx(gamma_dot, abs=2e-3)
+    # the error shrinks: late estimates are better than the early ones
+    early = abs(feats[2].velocity[1] - gamma_dot)
+    assert abs(last.velocity[1] - gamma_dot) < early
+
+
+def test_nan_bearing_and_missing_attitude_are_rejected_then_node_recovers(rig: Rig) -> None:
+    h, node, feats, diags = rig
+    good = camera_bearing(1.4, -0.3, 0.0, 0.0, 0.0)
+    h.set_time(10.0, wait_for=[node])
+    # 1. a bearing before any attitude
+    h.publish_bearing(10.0, good)
+    assert h.spin_until(lambda: counter(diags, NAME, "rejected_no_attitude") == 1)
+    # 2. a NaN bearing (with a valid attitude present)
+    h.publish_attitude(10.0)
+    assert h.spin_until(lambda: node.attitudes.latest is not None)
+    h.publish_bearing(10.0, [math.nan, 0.0, 1.0])
+    assert h.spin_until(lambda: counter(diags, NAME, "rejected_nonfinite_bearing") == 1)
+    # 3. an attitude too old for the bearing (0.5 s > attitude_max_age_s)
+    h.set_time(10.5, wait_for=[node])
+    h.publish_bearing(10.5, good)
+    assert h.spin_until(lambda: counter(diags, NAME, "rejected_no_attitude") == 2)
+    assert feats == []
+    # 4. the node keeps working
+    send_frame(h, node, 10.6, good, 0.0, 0.0, 0.0)
+    assert h.spin_until(lambda: len(feats) == 1)
+    assert feats[0].position[0] == pytest.approx(1.4, abs=1e-6)
+    assert feats[0].position[1] == pytest.approx(-0.3, abs=1e-6)
+    assert all(math.isfinite(v) for v in (*feats[0].position, *feats[0].velocity))
+    assert h.spin_until(lambda: counter(diags, NAME, "features_published") == 1)
+    assert counter(diags, NAME, "rejected_nonfinite_bearing") == 1
+
+
+def test_executable_starts_and_stops_on_sigint() -> None:
+    rc, out = start_and_interrupt("spiral_avoid.nodes.feature_ingest", NAME)
+    assert rc == 0, out
+    assert "Traceback" not in out
