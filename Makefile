@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cksum requirements.txt | cut -d' ' -f1)
 OUT    ?= out
 
-.PHONY: help venv demo test lint typecheck unit bench clean
+.PHONY: help venv demo test lint typecheck unit bench clean build
 
 help:
 	@echo "make demo   - run the main job (writes $(OUT)/demo)"
@@ -38,6 +38,9 @@ test: lint typecheck unit
 
 bench: $(STAMP)
 	$(PY) -m spiral_avoid.bench.vpc --quick
+
+build: $(STAMP)
+	. $(VENV)/bin/activate && colcon build --base-paths . --build-base build --install-base install
 
 clean:
 	rm -rf $(OUT) build install log .mypy_cache .ruff_cache .pytest_cache

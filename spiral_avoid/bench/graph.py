@@ -10,17 +10,22 @@ Brings the graph up with :mod:`spiral_avoid.launch` and flies ``--duration`` s o
   control period apart), from their arrival (wall clock) at a probe node in the benchmark process:
   ``/vpc/output`` (VPC timer), ``/setpoint/active`` (supervisor timer); and ``/clock`` itself (the
   simulator's pacing, which every sim-time timer inherits). p50 / p99 / max, ms.
+* **Tick delay after /clock**: arrival of a 40 Hz output minus the arrival of the ``/clock`` message
+  of the same instant at the same probe; this removes the sim's pacing and the probe's own stalls
+  from the jitter above and shows how late each node's timer runs.
 * **Missed ticks**: control instants in the sim-time span of a stream with no output stamped at them
   (``/setpoint/active`` over the whole run, ``/vpc/output`` between its first and last stamp), and
   the simulator's re-phased steps (``overruns``).
 * **VPC tick -> SET_ATTITUDE_TARGET on the wire**: a UDP tap sits on the offboard link (the sim
   sends to the tap, the tap forwards to the bridge and back, so the bridge talks to the tap as if it
   were the autopilot) and timestamps every SET_ATTITUDE_TARGET the bridge sends. Each
-  ``/vpc/output`` is matched to the first datagram after it carrying its ``u*`` (thrust as the
-  float32 ``F / 13 N``, yaw rate); latency = wire time - the output's arrival at the probe (its
-  publish time plus one DDS hop, ~0.5 ms). ``/setpoint/active`` -> wire is reported the same way.
-  The supervisor's timer fires on the same ``/clock`` as the VPC's, so it usually forwards the
-  previous period's VPC output: expect about one control period (25 ms at rate 1) plus a few ms.
+  ``/vpc/output`` is matched to the first datagram after it, within 4 control periods, carrying
+  its ``u*`` (thrust as the float32 ``F / 13 N``, yaw rate); latency = wire time - the output's
+  arrival at the probe (its publish time plus one DDS hop, ~0.5 ms). Outputs the supervisor did
+  not forward (stale, clamped, superseded) are counted as unmatched. ``/setpoint/active`` -> wire
+  is reported the same way. The supervisor's timer fires on the same ``/clock`` as the VPC's, so
+  whether it forwards this period's VPC output (a few ms) or the previous one's (one control
+  period more) depends on which callback runs first.
 * **CPU per node**: ``(utime + stime)`` from ``/proc/<pid>/stat`` over the running phase, in % of
   one core (psutil is not available); also the benchmark process itself (monitor + tap).
 
@@ -56,6 +61,8 @@ DEFAULT_DURATION_S = 300.0
 QUICK_DURATION_S = 20.0
 DEFAULT_SEED = 5
 FULL_SCALE_N = 13.0
+MATCH_WINDOW_PERIODS = 4
+"""A VPC output / setpoint not on the wire within this many control periods counts as unmatched."""
 
 
 # --- the offboard-link tap --------------------------------------------------------------------------
@@ -148,8 +155,12 @@ class BenchMonitor(Monitor):
         def on_solve(m: Any) -> None:
             self.solve_times.append(float(m.data))
 
-        for msg_type, topic, cb in ((JointState, topics.VPC_OUTPUT, on_vpc), (JointState, topics.SETPOINT, on_setpoint),
-                                    (Clock, topics.CLOCK, on_clock), (Float64, topics.VPC_SOLVE_TIME, on_solve)):
+        for msg_type, topic, cb in (
+            (JointState, topics.VPC_OUTPUT, on_vpc),
+            (JointState, topics.SETPOINT, on_setpoint),
+            (Clock, topics.CLOCK, on_clock),
+            (Float64, topics.VPC_SOLVE_TIME, on_solve),
+        ):
             self.node.create_subscription(msg_type, topic.name, cb, topics.qos_for(topic))
 
 
@@ -202,8 +213,12 @@ def summary_ms(values: Sequence[float]) -> dict[str, float | int]:
     """p50 / p99 / max of values given in seconds, in ms."""
     if not values:
         return {"n": 0, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
-    return {"n": len(values), "p50_ms": 1e3 * pct(values, 50), "p99_ms": 1e3 * pct(values, 99),
-            "max_ms": 1e3 * max(values)}
+    return {
+        "n": len(values),
+        "p50_ms": 1e3 * pct(values, 50),
+        "p99_ms": 1e3 * pct(values, 99),
+        "max_ms": 1e3 * max(values),
+    }
 
 
 def jitter(samples: Sequence[tuple[float, float]], period: float) -> tuple[list[float], int, int]:
@@ -219,9 +234,14 @@ def jitter(samples: Sequence[tuple[float, float]], period: float) -> tuple[list[
     return dev, missed, len(ks)
 
 
-def wire_latency(outputs: Sequence[tuple[float, float, float, float]], wire: Sequence[tuple[float, float, float]],
-                 ) -> tuple[list[float], int]:
-    """Latency from each output's arrival to the first later SET_ATTITUDE_TARGET carrying its command."""
+def wire_latency(
+    outputs: Sequence[tuple[float, float, float, float]], wire: Sequence[tuple[float, float, float]], window_s: float
+) -> tuple[list[float], int]:
+    """Latency from each output's arrival to the first SET_ATTITUDE_TARGET carrying its command.
+
+    Only datagrams within ``window_s`` (wall) after the arrival count: saturated commands repeat, and a
+    command the supervisor never forwarded must stay unmatched, not pair with a later identical one.
+    """
     lat: list[float] = []
     unmatched = 0
     times = [w[0] for w in wire]
@@ -230,10 +250,12 @@ def wire_latency(outputs: Sequence[tuple[float, float, float, float]], wire: Seq
         yaw32 = float(np.float32(yaw_rate))
         i = int(np.searchsorted(times, arrival - 0.002))  # the probe may see the output a hair after the bridge
         hit = None
-        for j in range(i, min(len(wire), i + 40)):
-            _, th, yr = wire[j]
+        for j in range(i, len(wire)):
+            tw, th, yr = wire[j]
+            if tw > arrival + window_s:
+                break
             if abs(th - thr32) <= 1e-7 and abs(yr - yaw32) <= 1e-9:
-                hit = wire[j][0]
+                hit = tw
                 break
         if hit is None:
             unmatched += 1
@@ -248,7 +270,7 @@ def running_only(samples: Sequence[Any], start: float | None, end: float | None)
     return [s for s in samples if s[1] >= start - 1e-9 and (end is None or s[1] <= end + 1e-9)]
 
 
-def analyse(mon: BenchMonitor, tap: MavlinkTap, cpu: CpuSampler, period: float) -> dict[str, Any]:
+def analyse(mon: BenchMonitor, tap: MavlinkTap, cpu: CpuSampler, period: float, rate: float) -> dict[str, Any]:
     sim = mon.sim()
     start = float(sim["encounter_start_s"]) if sim.get("encounter_start_s") else None
     end = start + float(sim.get("encounter_time_s", "nan")) if start is not None else None
@@ -258,18 +280,36 @@ def analyse(mon: BenchMonitor, tap: MavlinkTap, cpu: CpuSampler, period: float) 
     vpc_dev, vpc_missed, vpc_n = jitter([(a, s) for a, s, *_ in vpc], period)
     sp_dev, sp_missed, sp_n = jitter([(a, s) for a, s, *_ in sps], period)
     clk_dev, _, clk_n = jitter(clk, period)
+    clock_at = {round(st / period): a for a, st in clk}
+    after_clock = {
+        name: [a - clock_at[round(st / period)] for a, st, *_ in samples if round(st / period) in clock_at]
+        for name, samples in (("vpc_output", vpc), ("setpoint_active", sps))
+    }
     wire = sorted(tap.setpoints)
-    vpc_lat, vpc_unmatched = wire_latency(vpc, wire)
-    sp_lat, sp_unmatched = wire_latency(sps, wire)
+    window = MATCH_WINDOW_PERIODS * period / rate
+    vpc_lat, vpc_unmatched = wire_latency(vpc, wire, window)
+    sp_lat, sp_unmatched = wire_latency(sps, wire, window)
     return {
-        "jitter": {"vpc_output": summary_ms(vpc_dev), "setpoint_active": summary_ms(sp_dev),
-                   "clock": summary_ms(clk_dev)},
-        "ticks": {"vpc_output_received": vpc_n, "vpc_output_missed": vpc_missed,
-                  "setpoint_received": sp_n, "setpoint_missed": sp_missed, "clock_received": clk_n,
-                  "sim_overruns": int(sim.get("overruns", "0") or 0),
-                  "sim_achieved_real_time_factor": float(sim.get("achieved_real_time_factor", "nan") or "nan")},
-        "latency": {"vpc_output_to_wire": {**summary_ms(vpc_lat), "unmatched": vpc_unmatched},
-                    "setpoint_to_wire": {**summary_ms(sp_lat), "unmatched": sp_unmatched}},
+        "jitter": {
+            "vpc_output": summary_ms(vpc_dev),
+            "setpoint_active": summary_ms(sp_dev),
+            "clock": summary_ms(clk_dev),
+        },
+        "delay_after_clock": {k: summary_ms(v) for k, v in after_clock.items()},
+        "ticks": {
+            "vpc_output_received": vpc_n,
+            "vpc_output_missed": vpc_missed,
+            "setpoint_received": sp_n,
+            "setpoint_missed": sp_missed,
+            "clock_received": clk_n,
+            "sim_overruns": int(sim.get("overruns", "0") or 0),
+            "sim_max_step_lateness_ms": float(sim.get("max_step_lateness_ms", "nan") or "nan"),
+            "sim_achieved_real_time_factor": float(sim.get("achieved_real_time_factor", "nan") or "nan"),
+        },
+        "latency": {
+            "vpc_output_to_wire": {**summary_ms(vpc_lat), "unmatched": vpc_unmatched},
+            "setpoint_to_wire": {**summary_ms(sp_lat), "unmatched": sp_unmatched},
+        },
         "vpc_solve": summary_ms(mon.solve_times),
         "cpu_percent_of_one_core": {k: round(v, 1) for k, v in cpu.percent().items()},
         "wire_setpoints": len(wire),
@@ -280,18 +320,30 @@ def print_report(res: Mapping[str, Any], out: Any) -> None:
     def row(name: str, s: Mapping[str, Any]) -> str:
         return f"  {name:32s} n={s['n']:6d}  p50 {s['p50_ms']:7.3f}  p99 {s['p99_ms']:7.3f}  max {s['max_ms']:8.3f} ms"
 
-    print(f"graph benchmark: {res['duration_s']:g} s of sim time at rate {res['rate']:g}, encounter "
-          f"{res['encounter']} (outcome {res['outcome']}, VPC active {res['vpc_active_s']:.1f} s), "
-          f"{os.cpu_count()} CPUs", file=out)
+    print(
+        f"graph benchmark: {res['duration_s']:g} s of sim time at rate {res['rate']:g}, encounter "
+        f"{res['encounter']} (outcome {res['outcome']}, VPC active {res['vpc_active_s']:.1f} s), "
+        f"{os.cpu_count()} CPUs",
+        file=out,
+    )
     print("control-period jitter |interval - 25 ms| (arrival at a probe):", file=out)
-    for k, name in (("vpc_output", "/vpc/output (VPC timer)"), ("setpoint_active", "/setpoint/active (supervisor)"),
-                    ("clock", "/clock (sim pacing)")):
+    for k, name in (
+        ("vpc_output", "/vpc/output (VPC timer)"),
+        ("setpoint_active", "/setpoint/active (supervisor)"),
+        ("clock", "/clock (sim pacing)"),
+    ):
         print(row(name, res["jitter"][k]), file=out)
+    print("tick delay after the /clock of the same instant (same probe):", file=out)
+    for k, name in (("vpc_output", "/vpc/output"), ("setpoint_active", "/setpoint/active")):
+        print(row(name, res["delay_after_clock"][k]), file=out)
     t = res["ticks"]
-    print(f"missed ticks: /vpc/output {t['vpc_output_missed']} of {t['vpc_output_received'] + t['vpc_output_missed']}, "
-          f"/setpoint/active {t['setpoint_missed']} of {t['setpoint_received'] + t['setpoint_missed']}; "
-          f"sim overruns {t['sim_overruns']}, achieved real-time factor {t['sim_achieved_real_time_factor']:.3f}",
-          file=out)
+    print(
+        f"missed ticks: /vpc/output {t['vpc_output_missed']} of {t['vpc_output_received'] + t['vpc_output_missed']}, "
+        f"/setpoint/active {t['setpoint_missed']} of {t['setpoint_received'] + t['setpoint_missed']}; "
+        f"sim overruns {t['sim_overruns']} (max step lateness {t['sim_max_step_lateness_ms']:.1f} ms), "
+        f"achieved real-time factor {t['sim_achieved_real_time_factor']:.3f}",
+        file=out,
+    )
     lat = res["latency"]
     print("latency to SET_ATTITUDE_TARGET on the wire:", file=out)
     for key, name in (("vpc_output_to_wire", "/vpc/output -> wire"), ("setpoint_to_wire", "/setpoint/active -> wire")):
@@ -334,23 +386,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         holder["mon"] = BenchMonitor()
         return holder["mon"]
 
-    cfg = GraphConfig(encounter=enc, rate=args.rate, duration_s=duration, offboard_port=bridge_port,
-                      sim_overrides={"offboard_remote_port": tap.port})
+    cfg = GraphConfig(
+        encounter=enc,
+        rate=args.rate,
+        duration_s=duration,
+        offboard_port=bridge_port,
+        sim_overrides={"offboard_remote_port": tap.port},
+    )
     # The monitor is closed inside run_graph; analyse from the samples it gathered (plain lists).
     try:
         code, rec = run_graph(cfg, quiet=True, on_spin=cpu.hook, monitor_factory=factory)
     finally:
         tap.close()
     mon = holder["mon"]
-    res = analyse(mon, tap, cpu, period)
+    res = analyse(mon, tap, cpu, period, args.rate)
     vpc_stamps = [s for _, s, *_ in mon.vpc]
-    res.update({
-        "duration_s": duration, "rate": args.rate, "encounter": f"collision/{args.seed}",
-        "outcome": rec.get("outcome"), "status": rec.get("status"),
-        "vpc_active_s": (max(vpc_stamps) - min(vpc_stamps)) if vpc_stamps else 0.0,
-        "cpus": os.cpu_count(), "median_vpc_solve_ms": 1e3 * statistics.median(mon.solve_times)
-        if mon.solve_times else None, "log_dir": rec.get("log_dir"),
-    })
+    res.update(
+        {
+            "duration_s": duration,
+            "rate": args.rate,
+            "encounter": f"collision/{args.seed}",
+            "outcome": rec.get("outcome"),
+            "status": rec.get("status"),
+            "vpc_active_s": (max(vpc_stamps) - min(vpc_stamps)) if vpc_stamps else 0.0,
+            "cpus": os.cpu_count(),
+            "median_vpc_solve_ms": 1e3 * statistics.median(mon.solve_times) if mon.solve_times else None,
+            "log_dir": rec.get("log_dir"),
+        }
+    )
     print_report(res, sys.stdout)
     if args.json:
         print(json.dumps(_finite_or_none(res), sort_keys=True, allow_nan=False))

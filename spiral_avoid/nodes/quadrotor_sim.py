@@ -1,0 +1,653 @@
+"""``quadrotor_sim``: a PX4-SITL-like simulator node; owns sim time, the vehicle, the intruder and the camera.
+
+The plant (:class:`~spiral_avoid.sim.plant.QuadrotorPlant`), the camera
+(:class:`~spiral_avoid.sim.camera.SphericalCamera`) and the encounter
+(:mod:`spiral_avoid.sim.encounters`) are the ones the in-process campaign flies, seeded the same
+way (:func:`~spiral_avoid.sim.encounters.plant_rng`, :func:`~spiral_avoid.sim.encounters.camera_rng`),
+so one encounter seed gives the same disturbances and camera noise in the graph and in-process.
+
+Sim time
+    A wall-clock loop (its own thread; the node never paces itself on sim time) advances the plant
+    by ``control_period_s`` per step, ``real_time_factor`` times faster than wall time (> 1 runs
+    faster). Each step: the plant is stepped with the command in force, then the data of the new
+    instant ``t_k`` goes out (MAVLink telemetry, camera frame, ground truth), and ``/clock = t_k``
+    follows ``clock_delay_fraction`` of a wall step later. Data first, clock second: when the
+    other nodes' sim-time timers fire at ``t_k`` the telemetry and the frame of ``t_k`` have
+    already reached them, as in the in-process loop (a frame is fused before the control step of
+    its instant, and the command computed from the state at ``t_k`` flies over ``[t_k, t_k+1]``
+    if it comes back within the rest of the wall step). A step that starts more than one wall step
+    late re-phases the schedule (counted as ``overruns``) instead of bursting.
+
+MAVLink (like PX4 SITL, :class:`~spiral_avoid.mavlink.sitl.SitlMavlinkServer`)
+    The server's clock is sim time, so COM_OF_LOSS_T, the offboard stream rule and the 1 Hz
+    HEARTBEAT are sim-time rules, independent of the real-time factor; ``time_boot_ms`` of
+    ATTITUDE / LOCAL_POSITION_NED is sim time in ms. It is polled every step and whenever a
+    datagram arrives between steps. When the autopilot gives no active setpoint (POSCTL before
+    OFFBOARD, HOLD after a failsafe, disarmed) the vehicle flies its own controller, the project's
+    regular control (:class:`~spiral_avoid.core.supervisor.RegularController`, hold altitude and
+    heading, same parameters as the supervisor's; the plant's velocity loop holds ``v``), i.e.
+    straight and level exactly like the campaign's unavoided path.
+
+Start-up sequencing (phases, reported on ``/diagnostics`` as ``phase``)
+    1. ``waiting_for_nodes`` (only if ``wait_for_nodes`` is set): sim time is held at 0 (``/clock``
+       = 0 is re-published every 50 ms of wall time) until every named node has published on
+       ``/diagnostics``, i.e. is constructed and spinning (merely appearing in the graph happens
+       before a node has built its subscriptions).
+    2. ``preroll``: sim time runs, the MAVLink link works, but the vehicle is parked in the trimmed
+       initial state of the encounter (the plant is not stepped, so no disturbance is drawn) and
+       the camera and the intruder are off. It lasts until the autopilot is armed in OFFBOARD
+       (``wait_for_offboard``) and then ``preroll_settle_s`` more.
+    3. ``running``: the encounter clock starts at that step, ``encounter_start_s`` (a multiple of
+       the control period); encounter time = sim time - ``encounter_start_s``. Camera frames are
+       taken at encounter steps 0, 4, 8, ... exactly as in-process.
+    4. ``finished`` after ``duration_s`` of encounter time (never if 0): the plant stops and sim
+       time is held at the last instant; ``/diagnostics`` carries the final minimum range.
+    ``startup_timeout_s`` (wall) bounds phases 1-2: when it expires the sim moves on anyway and
+    logs a warning (``start_reason`` says why).
+
+Published
+    ``/clock`` (``rosgraph_msgs/Clock``) every step; ``/camera/bearing`` (``geometry_msgs/Vector3Stamped``,
+    frame ``camera``, unit bearing with the camera's noise, stamp = sim time of the frame) every
+    ``image_period_s``; ``/sim/own/pose`` and ``/sim/intruder/pose`` (``geometry_msgs/PoseStamped``,
+    frame ``ned``) and ``/sim/range`` (``std_msgs/Float64``, m) every step while running;
+    ``/sim/encounter`` (``std_msgs/String``, latched): the exact encounter record
+    (:meth:`~spiral_avoid.sim.encounters.Encounter.to_json`); ``/diagnostics``: phase, sim and
+    encounter time, autopilot mode, counters and the running minimum range (segment-exact, as
+    :func:`~spiral_avoid.sim.closed_loop.fly` computes it).
+Subscribed
+    ``/diagnostics`` (only to see which nodes are up).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import select
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, Vector3Stamped
+from numpy.typing import NDArray
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64, String
+
+from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.params import ParamSpec
+from spiral_avoid.core.supervisor import RegularController, SupervisorConfig
+from spiral_avoid.mavlink.autopilot import OffboardAutopilot
+from spiral_avoid.mavlink.codec import DEFAULT_THRUST_FULL_SCALE_N
+from spiral_avoid.mavlink.sitl import SitlMavlinkServer
+from spiral_avoid.nodes import topics
+from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
+from spiral_avoid.nodes.conversions import (
+    DIAGNOSTICS_PERIOD_SPEC,
+    NodeHealth,
+    declare_local_params,
+    logger,
+    quaternion_from_euler,
+    time_msg,
+)
+from spiral_avoid.nodes.mavlink_bridge import declare_regular_control
+from spiral_avoid.sim.camera import CameraConfig, SphericalCamera
+from spiral_avoid.sim.closed_loop import segment_min_distance
+from spiral_avoid.sim.encounters import (
+    KINDS,
+    Encounter,
+    EncounterConfig,
+    camera_rng,
+    generate_encounter,
+    plant_rng,
+)
+from spiral_avoid.sim.plant import PlantConfig, QuadrotorPlant
+
+NODE_NAME = "quadrotor_sim"
+COLLISION_RADIUS_M = 0.25
+_TIME_BIAS_S = 1e-6
+"""Added to the MAVLink server's notion of now: ``time_boot_ms`` truncates, and e.g. 0.35 s * 1000
+is 349.999... in floating point; 1 us keeps every control instant on its exact millisecond."""
+_HOLD_REPUBLISH_S = 0.05
+"""Wall period of re-publishing a held ``/clock`` (waiting and finished phases)."""
+
+
+class Phase(enum.StrEnum):
+    """Simulator phase (see the module docstring)."""
+
+    WAITING_FOR_NODES = "waiting_for_nodes"
+    PREROLL = "preroll"
+    RUNNING = "running"
+    FINISHED = "finished"
+
+
+def _port_spec(doc: str) -> ParamSpec:
+    return ParamSpec("int", 0, 65535, "", doc)
+
+
+LOCAL_PARAMS: dict[str, tuple[ParamSpec, Any]] = {
+    "encounter_kind": (
+        ParamSpec("str", doc="collision | non-collision | random (ignored with encounter_json)"),
+        "collision",
+    ),
+    "seed": (ParamSpec("int", 0, 2**63 - 1, "", "encounter seed: geometry, plant and camera noise"), 0),
+    "encounter_json": (ParamSpec("str", doc="exact encounter record (Encounter.to_json); overrides kind/seed"), ""),
+    "real_time_factor": (ParamSpec("float", 1e-3, 1e3, "", "sim seconds per wall second (> 1 runs faster)"), 1.0),
+    "duration_s": (ParamSpec("float", 0.0, 1e6, "s", "encounter time to fly; 0 = run until stopped"), 0.0),
+    "offboard_local_port": (_port_spec("UDP port the offboard link binds (PX4 SITL: 14580; 0 = ephemeral)"), 14580),
+    "offboard_remote_port": (_port_spec("UDP port the offboard API listens on (PX4 SITL: 14540)"), 14540),
+    "gcs_local_port": (_port_spec("UDP port the GCS link binds (PX4 SITL: 18570; 0 = ephemeral)"), 18570),
+    "gcs_remote_port": (_port_spec("UDP port a ground station listens on (QGC: 14550; 0 = no GCS link)"), 14550),
+    "thrust_full_scale_n": (
+        ParamSpec("float", 0.1, 1e3, "N", "thrust of a normalised SET_ATTITUDE_TARGET thrust 1"),
+        DEFAULT_THRUST_FULL_SCALE_N,
+    ),
+    "com_of_loss_t_s": (
+        ParamSpec("float", 0.01, 60.0, "s", "PX4 COM_OF_LOSS_T: offboard loss -> HOLD (sim time)"),
+        1.0,
+    ),
+    "telemetry_rate_hz": (
+        ParamSpec("float", 0.1, 1e3, "Hz", "ATTITUDE / LOCAL_POSITION_NED rate (at most once per step, sim time)"),
+        50.0,
+    ),
+    "wait_for_offboard": (
+        ParamSpec("bool", doc="start the encounter only once the autopilot is armed in OFFBOARD"),
+        True,
+    ),
+    "wait_for_nodes": (
+        ParamSpec("str", doc="comma-separated node names that must report on /diagnostics before sim time starts"),
+        "",
+    ),
+    "startup_timeout_s": (
+        ParamSpec("float", 0.0, 1e4, "s", "wall time after which the sim starts anyway (0 = wait forever)"),
+        30.0,
+    ),
+    "preroll_settle_s": (
+        ParamSpec("float", 0.0, 60.0, "s", "sim time between OFFBOARD engaging and the encounter start"),
+        0.5,
+    ),
+    "clock_delay_fraction": (
+        ParamSpec("float", 0.0, 0.9, "", "fraction of a wall step between an instant's data and its /clock"),
+        0.4,
+    ),
+    "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
+}
+
+
+class SimVehicle:
+    """The plant as the MAVLink server's :class:`~spiral_avoid.mavlink.sitl.VehicleLike`.
+
+    ``apply_setpoint`` only stores the command; :meth:`step` flies it for one control period, or,
+    when the autopilot has no active setpoint, the vehicle's own controller: the project's regular
+    control (:class:`~spiral_avoid.core.supervisor.RegularController`: altitude and heading hold),
+    restarted (current altitude and heading) whenever it takes over from an offboard setpoint.
+    """
+
+    def __init__(self, plant: QuadrotorPlant, hold: SupervisorConfig) -> None:
+        self.plant = plant
+        self.regular = RegularController(hold)
+        self.command: tuple[float, float] | None = None
+        self._offboard = False
+        self.body_rates = (0.0, 0.0, 0.0)
+        self.offboard_steps = 0
+        self.own_steps = 0
+
+    def telemetry(self) -> tuple[float, ...]:
+        p = self.plant
+        s = p.state
+        pos, vel = s.position, s.velocity
+        return (
+            s.roll,
+            s.pitch,
+            s.yaw,
+            *self.body_rates,
+            float(pos[0]),
+            float(pos[1]),
+            float(pos[2]),
+            float(vel[0]),
+            float(vel[1]),
+            float(vel[2]),
+        )
+
+    def apply_setpoint(self, thrust_n: float | None, yaw_rate: float | None) -> None:
+        self.command = None if thrust_n is None or yaw_rate is None else (float(thrust_n), float(yaw_rate))
+
+    def step(self, dt: float) -> tuple[float, float]:
+        """Fly one control period; returns the command flown (N, rad/s)."""
+        p = self.plant
+        before = p.state
+        if self.command is not None:
+            cmd = self.command
+            self._offboard = True
+            self.offboard_steps += 1
+        else:
+            if self._offboard:
+                self.regular.reset(None)
+                self._offboard = False
+            cmd = self.regular.command(p.vertical_speed, before.yaw, dt)
+            self.own_steps += 1
+        p.step(cmd[0], cmd[1], dt)
+        after = p.state
+        # Body (FRD) rates from the Euler-angle rates over the step (ZYX kinematics).
+        phi, theta = after.roll, after.pitch
+        phi_dot = (after.roll - before.roll) / dt
+        theta_dot = (after.pitch - before.pitch) / dt
+        psi_dot = after.yaw_rate
+        self.body_rates = (
+            phi_dot - psi_dot * math.sin(theta),
+            theta_dot * math.cos(phi) + psi_dot * math.sin(phi) * math.cos(theta),
+            -theta_dot * math.sin(phi) + psi_dot * math.cos(phi) * math.cos(theta),
+        )
+        return cmd
+
+
+def make_encounter(kind: str, seed: int, encounter_json: str, params: dict[str, Any]) -> Encounter:
+    """The encounter of the parameters: the exact record if given, else a generated one."""
+    if encounter_json.strip():
+        return Encounter.from_json(encounter_json)
+    if kind not in KINDS:
+        raise NodeConfigError(
+            f"{NODE_NAME}: parameter 'encounter_kind' must be one of {', '.join(KINDS)} (got {kind!r})"
+        )
+    return generate_encounter(kind, seed, EncounterConfig.from_params(params))
+
+
+class QuadrotorSimNode(Node):
+    """The simulator as a node; ``kwargs`` go to :class:`rclpy.node.Node` (context, overrides)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self.params = declare_node_params(self, NODE_NAME)
+        local = declare_local_params(self, LOCAL_PARAMS)
+        hold = declare_regular_control(self, self.params)
+        self.local = local
+        self.period_s = float(self.params["control_period_s"])
+        self._period_ns = round(self.period_s * 1e9)
+        self.rtf = float(local["real_time_factor"])
+        self.duration_s = float(local["duration_s"])
+        try:
+            self.encounter = make_encounter(
+                str(local["encounter_kind"]), int(local["seed"]), str(local["encounter_json"]), self.params
+            )
+        except InvalidInputError as exc:
+            raise NodeConfigError(f"{NODE_NAME}: parameter 'encounter_json': {exc}") from exc
+        enc = self.encounter
+        self.steps = round(self.duration_s / self.period_s) if self.duration_s > 0.0 else 0
+        plant = QuadrotorPlant(
+            PlantConfig.from_params(self.params),
+            plant_rng(enc),
+            position_ned=enc.own_position_ned,
+            yaw_rad=enc.own_heading_rad,
+            speed_mps=enc.own_speed_mps,
+        )
+        self.vehicle = SimVehicle(plant, hold)
+        self.camera = SphericalCamera(CameraConfig.from_params(self.params), camera_rng(enc))
+        self._intruder_p0: NDArray[np.float64] = np.asarray(enc.intruder_position_ned, dtype=float)
+        self._intruder_v: NDArray[np.float64] = np.asarray(enc.intruder_velocity_ned, dtype=float)
+
+        gcs_remote_port = int(local["gcs_remote_port"])
+        try:
+            self.server = SitlMavlinkServer(
+                self.vehicle,
+                offboard_local_port=int(local["offboard_local_port"]),
+                offboard_remote=("127.0.0.1", int(local["offboard_remote_port"])),
+                gcs_remote=("127.0.0.1", gcs_remote_port) if gcs_remote_port > 0 else None,
+                gcs_local_port=int(local["gcs_local_port"]),
+                clock=lambda: 0.0,  # boot at sim time 0; every poll passes sim time explicitly
+                autopilot=OffboardAutopilot(com_of_loss_t_s=float(local["com_of_loss_t_s"])),
+                telemetry_rate_hz=float(local["telemetry_rate_hz"]),
+                thrust_full_scale_n=float(local["thrust_full_scale_n"]),
+            )
+        except OSError as exc:
+            raise NodeConfigError(f"{NODE_NAME}: cannot bind the MAVLink ports: {exc}") from exc
+
+        self.wait_for_nodes = tuple(n.strip().lstrip("/") for n in str(local["wait_for_nodes"]).split(",") if n.strip())
+        self._seen_nodes: set[str] = set()
+        self._lock = threading.Lock()
+        self.phase = Phase.WAITING_FOR_NODES if self.wait_for_nodes else Phase.PREROLL
+        self.start_reason = ""
+        self.k = 0  # sim steps since sim time 0
+        self.k_enc = 0  # encounter steps since the encounter start
+        self.encounter_start_s: float | None = None
+        self.frames = 0
+        self.overruns = 0
+        self.max_lateness_s = 0.0
+        self.min_range_m = math.inf
+        self.t_min_range_s = math.nan
+        self.range_m = math.nan
+        self._prev_rel: NDArray[np.float64] | None = None
+        self._offboard_since: float | None = None
+        self._t_wall0 = time.monotonic()
+        self._run_wall0: float | None = None
+        self._run_sim0 = 0.0
+        self._achieved_rtf = math.nan
+
+        self.clock_pub = self.create_publisher(Clock, topics.CLOCK.name, topics.qos_for(topics.CLOCK))
+        self.bearing_pub = self.create_publisher(
+            Vector3Stamped, topics.CAMERA_BEARING.name, topics.qos_for(topics.CAMERA_BEARING)
+        )
+        self.own_pub = self.create_publisher(PoseStamped, topics.TRUTH_OWN.name, topics.qos_for(topics.TRUTH_OWN))
+        self.intruder_pub = self.create_publisher(
+            PoseStamped, topics.TRUTH_INTRUDER.name, topics.qos_for(topics.TRUTH_INTRUDER)
+        )
+        self.range_pub = self.create_publisher(Float64, topics.TRUTH_RANGE.name, topics.qos_for(topics.TRUTH_RANGE))
+        self.encounter_pub = self.create_publisher(String, topics.ENCOUNTER.name, topics.qos_for(topics.ENCOUNTER))
+        self.create_subscription(
+            DiagnosticArray, topics.DIAGNOSTICS.name, self._on_diagnostics, topics.qos_for(topics.DIAGNOSTICS)
+        )
+        self.health = NodeHealth(self, {}, period_s=float(local["diagnostics_period_s"]))
+        self.encounter_pub.publish(String(data=enc.to_json()))
+        self.health.info(
+            encounter_kind=enc.kind,
+            encounter_seed=str(enc.seed),
+            encounter_duration_s=repr(enc.duration_s),
+            offboard_port=str(self.server.offboard_port),
+            gcs_port=str(self.server.gcs_port or 0),
+            real_time_factor=repr(self.rtf),
+            duration_s=repr(self.duration_s),
+        )
+        self._update_health()
+        logger(self).info(
+            f"encounter {enc.kind} seed {enc.seed}: t_cpa {enc.t_cpa_s:.2f} s, r0 {enc.r0_m:.2f} m, "
+            f"duration {self.duration_s:g} s (0 = until stopped); real-time factor {self.rtf:g}; MAVLink offboard "
+            f"127.0.0.1:{self.server.offboard_port} -> :{int(local['offboard_remote_port'])}, GCS "
+            + (f"127.0.0.1:{self.server.gcs_port} -> :{gcs_remote_port}" if gcs_remote_port else "off")
+        )
+        if self.wait_for_nodes:
+            logger(self).info(f"holding sim time at 0 until these nodes report: {', '.join(self.wait_for_nodes)}")
+        self.failed: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="quadrotor_sim-loop", daemon=True)
+        self._thread.start()
+
+    # --- time --------------------------------------------------------------------------------------
+
+    @property
+    def sim_time_s(self) -> float:
+        """Current sim time, s."""
+        return self.k * self._period_ns * 1e-9
+
+    @property
+    def encounter_time_s(self) -> float:
+        """Encounter time (sim time since the encounter start), s; 0 before it starts."""
+        return self.k_enc * self._period_ns * 1e-9
+
+    def _server_now(self) -> float:
+        return self.sim_time_s + _TIME_BIAS_S
+
+    # --- inputs ------------------------------------------------------------------------------------
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        with self._lock:
+            for st in msg.status:
+                self._seen_nodes.add(str(st.name).lstrip("/"))
+
+    def missing_nodes(self) -> list[str]:
+        """Nodes of ``wait_for_nodes`` that have not reported on /diagnostics yet."""
+        with self._lock:
+            return [n for n in self.wait_for_nodes if n not in self._seen_nodes]
+
+    # --- the loop ----------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except Exception as exc:  # report, unless this is just the context going away at shutdown
+            if self._stop.is_set() or not self.context.ok():
+                return
+            self.failed = exc
+            logger(self).error(f"simulation loop failed: {type(exc).__name__}: {exc}")
+            self.health.info(phase="failed", error=f"{type(exc).__name__}: {exc}")
+            self.health.publish()
+
+    def _wait_sockets(self, timeout_s: float) -> bool:
+        if timeout_s <= 0.0:
+            return False
+        readable, _, _ = select.select(self.server.sockets, [], [], timeout_s)
+        return bool(readable)
+
+    def _publish_clock(self) -> None:
+        msg = Clock()
+        msg.clock = time_msg(self.sim_time_s)
+        self.clock_pub.publish(msg)
+
+    def _hold(self, keep_holding: Callable[[], bool]) -> None:
+        """Hold sim time: service the MAVLink link and re-publish /clock until ``keep_holding()`` is False."""
+        next_clock = 0.0
+        next_health = 0.0
+        while not self._stop.is_set() and keep_holding():
+            now_w = time.monotonic()
+            if now_w >= next_clock:
+                self._publish_clock()
+                next_clock = now_w + _HOLD_REPUBLISH_S
+            if now_w >= next_health:
+                self._update_health()
+                next_health = now_w + 0.25
+            self._wait_sockets(min(_HOLD_REPUBLISH_S, max(0.0, next_clock - time.monotonic())))
+            self.server.poll(self._server_now())
+
+    def _loop(self) -> None:
+        wall_step = self.period_s / self.rtf
+        clock_delay = self.clock_delay_fraction * wall_step
+        timeout = float(self.local["startup_timeout_s"])
+        self.server.poll(self._server_now())
+        if self.phase is Phase.WAITING_FOR_NODES:
+
+            def waiting() -> bool:
+                missing = self.missing_nodes()
+                if not missing:
+                    logger(self).info("all nodes reported: sim time starts")
+                    return False
+                if timeout > 0.0 and time.monotonic() - self._t_wall0 > timeout:
+                    logger(self).warning(
+                        f"start-up timeout ({timeout:g} s): still missing {', '.join(missing)}; "
+                        "starting sim time anyway"
+                    )
+                    self.start_reason = f"timeout waiting for nodes ({', '.join(missing)})"
+                    return False
+                return True
+
+            self._hold(waiting)
+            self._set_phase(Phase.PREROLL)
+        if self.phase is Phase.PREROLL and self._ready_to_start(timeout):
+            self._start_encounter()
+            self._publish_instant()
+        next_step = time.monotonic()
+        clock_due: float | None = time.monotonic() + clock_delay
+        while not self._stop.is_set():
+            if self.phase is Phase.FINISHED:
+                if clock_due is not None:
+                    self._publish_clock()
+                self._hold(lambda: True)
+                return
+            # Between steps: take setpoints as they come, publish the pending /clock when due.
+            while True:
+                now_w = time.monotonic()
+                if clock_due is not None and now_w >= clock_due:
+                    self._publish_clock()
+                    clock_due = None
+                left = next_step - now_w
+                if left <= 0.0:
+                    break
+                wait = left if clock_due is None else min(left, clock_due - now_w)
+                if self._wait_sockets(wait):
+                    self.server.poll(self._server_now())
+            if clock_due is not None:
+                self._publish_clock()
+                clock_due = None
+            self.server.poll(self._server_now())  # the last setpoints before the step
+            self.max_lateness_s = max(self.max_lateness_s, time.monotonic() - next_step)
+            if self.phase is Phase.RUNNING:
+                self.vehicle.step(self.period_s)
+                self.k_enc += 1
+            self.k += 1
+            next_step += wall_step
+            if time.monotonic() > next_step:  # already late for the next step: re-phase, do not burst
+                self.overruns += 1
+                next_step = time.monotonic()
+            # The new instant: telemetry first (the server's streams), then the sim's own topics.
+            self.server.poll(self._server_now())
+            if self.phase is Phase.PREROLL and self._ready_to_start(timeout):
+                self._start_encounter()
+            if self.phase is Phase.RUNNING:
+                self._publish_instant()
+                if self.steps and self.k_enc >= self.steps:
+                    self._finish()
+            clock_due = time.monotonic() + clock_delay
+            if self.k % max(1, round(0.25 / self.period_s)) == 0:
+                self._update_health()
+
+    @property
+    def clock_delay_fraction(self) -> float:
+        return float(self.local["clock_delay_fraction"])
+
+    # --- phases ------------------------------------------------------------------------------------
+
+    def _ready_to_start(self, timeout: float) -> bool:
+        ap = self.server.autopilot
+        t = self.sim_time_s
+        if not bool(self.local["wait_for_offboard"]):
+            self.start_reason = self.start_reason or "not waiting for offboard"
+            return True
+        if ap.mode == "OFFBOARD" and ap.armed:
+            if self._offboard_since is None:
+                self._offboard_since = t
+                logger(self).info(f"autopilot armed in OFFBOARD at sim t={t:.3f} s")
+            if t - self._offboard_since >= float(self.local["preroll_settle_s"]) - 1e-9:
+                self.start_reason = self.start_reason or "armed in OFFBOARD"
+                return True
+            return False
+        self._offboard_since = None
+        if timeout > 0.0 and time.monotonic() - self._t_wall0 > timeout:
+            logger(self).warning(
+                f"start-up timeout ({timeout:g} s): autopilot is {ap.mode}, "
+                f"{'armed' if ap.armed else 'disarmed'}; starting the encounter anyway "
+                "(the vehicle flies its own controller)"
+            )
+            self.start_reason = f"timeout waiting for offboard (mode {ap.mode}, armed {ap.armed})"
+            return True
+        return False
+
+    def _start_encounter(self) -> None:
+        self.encounter_start_s = self.sim_time_s
+        self.k_enc = 0
+        self._run_wall0 = time.monotonic()
+        self._run_sim0 = self.sim_time_s
+        self._set_phase(Phase.RUNNING)
+        logger(self).info(f"encounter starts at sim t={self.encounter_start_s:.3f} s ({self.start_reason})")
+
+    def _finish(self) -> None:
+        self._update_health()  # freezes the achieved real-time factor of the run
+        self._set_phase(Phase.FINISHED)
+        logger(self).info(
+            f"encounter finished at t={self.encounter_time_s:.3f} s: minimum range {self.min_range_m:.3f} m "
+            f"at t={self.t_min_range_s:.3f} s"
+            + (" (COLLISION)" if self.min_range_m < COLLISION_RADIUS_M else " (no collision)")
+        )
+
+    def _set_phase(self, phase: Phase) -> None:
+        self.phase = phase
+        self._update_health()
+        self.health.publish()
+
+    # --- outputs -----------------------------------------------------------------------------------
+
+    def _publish_instant(self) -> None:
+        """Ground truth, range and (every T_i) the camera frame of the current instant."""
+        t_enc = self.encounter_time_s
+        stamp = time_msg(self.sim_time_s)
+        s = self.vehicle.plant.state
+        intr = self._intruder_p0 + self._intruder_v * t_enc
+        rel = intr - s.position
+        rng = float(np.linalg.norm(rel))
+        if self._prev_rel is None:
+            if rng < self.min_range_m:
+                self.min_range_m, self.t_min_range_s = rng, t_enc
+        else:
+            d, frac = segment_min_distance(self._prev_rel, rel)
+            if d < self.min_range_m:
+                self.min_range_m, self.t_min_range_s = d, t_enc - self.period_s + frac * self.period_s
+        self._prev_rel = rel
+        self.range_m = rng
+        final = bool(self.steps) and self.k_enc >= self.steps
+        if self.k_enc % self.camera.decimation == 0 and not final:
+            b = self.camera.observe(s, intr)
+            bm = Vector3Stamped()
+            bm.header.stamp = stamp
+            bm.header.frame_id = "camera"
+            bm.vector.x, bm.vector.y, bm.vector.z = float(b[0]), float(b[1]), float(b[2])
+            self.bearing_pub.publish(bm)
+            self.frames += 1
+        own = PoseStamped()
+        own.header.stamp = stamp
+        own.header.frame_id = "ned"
+        own.pose.position.x, own.pose.position.y, own.pose.position.z = (float(v) for v in s.position)
+        q = quaternion_from_euler(s.roll, s.pitch, s.yaw)
+        o = own.pose.orientation
+        o.x, o.y, o.z, o.w = q
+        self.own_pub.publish(own)
+        im = PoseStamped()
+        im.header.stamp = stamp
+        im.header.frame_id = "ned"
+        im.pose.position.x, im.pose.position.y, im.pose.position.z = (float(v) for v in intr)
+        im.pose.orientation.w = 1.0
+        self.intruder_pub.publish(im)
+        self.range_pub.publish(Float64(data=rng))
+
+    def _update_health(self) -> None:
+        ap = self.server.autopilot
+        st = self.server.stats
+        achieved = self._achieved_rtf
+        if self._run_wall0 is not None and self.phase is Phase.RUNNING:
+            wall = time.monotonic() - self._run_wall0
+            if wall > 0.0:
+                achieved = self._achieved_rtf = (self.sim_time_s - self._run_sim0) / wall
+        start = self.encounter_start_s
+        self.health.info(
+            phase=self.phase.value,
+            start_reason=self.start_reason,
+            sim_time_s=f"{self.sim_time_s:.3f}",
+            encounter_time_s=f"{self.encounter_time_s:.3f}",
+            encounter_start_s="" if start is None else repr(start),
+            mode=ap.mode,
+            armed=str(ap.armed).lower(),
+            failsafe=str(ap.failsafe).lower(),
+            frames=str(self.frames),
+            steps_offboard=str(self.vehicle.offboard_steps),
+            steps_own_controller=str(self.vehicle.own_steps),
+            setpoints_received=str(st.setpoints),
+            setpoints_rejected=str(st.setpoints_rejected),
+            overruns=str(self.overruns),
+            max_step_lateness_ms=f"{1e3 * self.max_lateness_s:.2f}",
+            achieved_real_time_factor=f"{achieved:.3f}",
+            offboard_peer=""
+            if self.server.offboard_peer is None
+            else f"{self.server.offboard_peer[0]}:{self.server.offboard_peer[1]}",
+            range_m=f"{self.range_m:.4f}",
+            min_range_m=repr(self.min_range_m),
+            t_min_range_s=repr(self.t_min_range_s),
+            collision=str(self.min_range_m < COLLISION_RADIUS_M).lower(),
+            waiting_for=",".join(self.missing_nodes()) if self.phase is Phase.WAITING_FOR_NODES else "",
+        )
+
+    # --- lifetime ----------------------------------------------------------------------------------
+
+    def destroy_node(self) -> None:
+        """Stop the loop, close the MAVLink sockets, destroy the node."""
+        self._stop.set()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=2.0)
+        self.server.close()
+        super().destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ros2 run spiral_avoid quadrotor_sim``."""
+    return run_node(QuadrotorSimNode, argv=argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,261 @@
+"""Graph tests (tier 3): ``spiral-avoid-launch`` flies a seeded encounter through all six node processes
+over real DDS and UDP MAVLink, and agrees with the in-process loop; stopping leaves no process behind.
+
+Agreement and its tolerance. The graph runs the same plant, camera and noise streams as
+``EncounterRunner`` (same seeds, same number of draws), so the camera frames are identical and so,
+up to which telemetry sample feature_ingest pairs with a frame, are the features, the first
+detection and the decision; what differs is timing. In-process, the command computed from the state at
+``t_k`` flies over ``[t_k, t_k+1]``; in the graph the supervisor's timer fires on the same ``/clock``
+as the VPC's, so it usually uses the VPC output of the previous period, and DDS/UDP latency or a
+busy CPU can add another period now and then. That is 0-3 extra control periods (up to 75 ms) of
+command latency. The test first checks, in-process, that this encounter is insensitive to that: with
++25, +50 and +75 ms of transport delay in the plant the outcome, the branch and k_s stay put and the
+minimum range moves by less than ``MIN_RANGE_TOL_M / 2`` (measured: 0.017 m and 0.025 s at +75 ms).
+The graph must then match the undelayed in-process run with the same decision branch and the same
+``k_d``, the minimum range within ``MIN_RANGE_TOL_M`` = 0.1 m and k_s within ``K_S_TOL_S`` = 0.5 s
+(20 control periods). The graph also differs in ways a plant delay does not model: the VPC node
+extrapolates the last 10 Hz features linearly to each 40 Hz tick where the in-process loop asks the
+rate filter, and on a loaded machine a VPC output now and then arrives too late and the supervisor
+flies one period of regular control instead. The VPC's command is often saturated (+-10 deg/s), so
+such differences can flip a turn for a few periods and move k_s, the first step after k_d with J_psi* below
+epsilon, by several periods. Measured over repeated runs at rate 1 on this 2-core machine (load
+average 2-7 from other jobs): minimum range 0.734-0.748 m vs 0.742 m in-process, k_s 3.025-3.25 s
+vs 3.0 s. The tolerances are about three and two times those deviations; 0.1 m is also far from
+deciding "collision" (the minimum range is 0.49 m above the 0.25 m collision radius).
+
+Rate: the six Python nodes take about 0.8 of a core per unit of real-time factor together
+(``python -m spiral_avoid.bench.graph``), so on this 2-core machine rate 4-8 is out of reach (the
+sim overruns, the VPC misses ticks and the outcome changes), and even at rate 2, with other jobs
+running, runs were seen 0.36 m and 0.5 s away from the in-process result; rate 1, the real-time
+operating point, keeps the agreement above and takes about 30 s of wall time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from spiral_avoid.campaign.encounter_run import EncounterRunner
+from spiral_avoid.core.params import load_params
+from spiral_avoid.sim.encounters import EncounterConfig, generate_encounter
+
+ROOT = Path(__file__).resolve().parents[1]
+KIND, SEED = "collision", 13  # t_cpa 9.2 s, r0 3.0 m: 24 s of sim time, about 30 s of wall time at rate 1
+RATE = 1.0
+MIN_RANGE_TOL_M = 0.1
+K_S_TOL_S = 0.5
+
+
+def domain_id() -> int:
+    """A domain for the launched graph that differs from this test process's own."""
+    own = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
+    return 1 + (own + 50) % 100
+
+
+def launcher(*args: str) -> list[str]:
+    return [sys.executable, "-m", "spiral_avoid.launch", "--domain-id", str(domain_id()), *args]
+
+
+def env() -> dict[str, str]:
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(ROOT), *[p for p in e.get("PYTHONPATH", "").split(os.pathsep) if p]])
+    return e
+
+
+def alive(pid: int) -> bool:
+    """True if ``pid`` exists and is not a zombie."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def processes_in_groups(pgids: set[int]) -> list[int]:
+    """Live processes whose process group is one of ``pgids`` (a node's own children would be there)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) in pgids and fields[0] != "Z":
+            out.append(int(d.name))
+    return out
+
+
+def in_process_reference() -> Any:
+    params = load_params()
+    enc = generate_encounter(KIND, SEED, EncounterConfig.from_params(params["quadrotor_sim"]))
+    ref = EncounterRunner(params).run(enc)
+    for extra in (0.025, 0.05, 0.075):
+        delayed = {k: dict(v) for k, v in params.items()}
+        delayed["quadrotor_sim"]["thrust_delay_s"] += extra
+        delayed["quadrotor_sim"]["yaw_rate_cmd_delay_s"] += extra
+        d = EncounterRunner(delayed).run(enc)
+        assert (d.outcome, d.decision_branch) == (ref.outcome, ref.decision_branch), (
+            f"precondition: encounter {KIND}/{SEED} is not robust to +{extra * 1e3:.0f} ms of latency in-process "
+            f"({d.outcome}, {d.decision_branch} vs {ref.outcome}, {ref.decision_branch}); pick another seed"
+        )
+        assert abs(d.min_range_m - ref.min_range_m) < MIN_RANGE_TOL_M / 2, (extra, d.min_range_m, ref.min_range_m)
+        assert d.k_s_s is not None and ref.k_s_s is not None and abs(d.k_s_s - ref.k_s_s) < K_S_TOL_S
+    return enc, ref
+
+
+def test_the_graph_flies_the_encounter_like_the_in_process_loop(tmp_path: Path) -> None:
+    enc, ref = in_process_reference()
+    assert ref.outcome == "successful", ref
+    proc = subprocess.run(
+        launcher(
+            "--encounter",
+            KIND,
+            "--seed",
+            str(SEED),
+            "--rate",
+            str(RATE),
+            "--json",
+            "--quiet",
+            "--log-dir",
+            str(tmp_path),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env=env(),
+        cwd=ROOT,
+    )
+    assert proc.stdout.strip(), proc.stderr
+    rec = json.loads(proc.stdout.strip().splitlines()[-1])
+    context = f"graph: {json.dumps({k: rec[k] for k in ('status', 'sim', 'log_dir')})}\nstderr:\n{proc.stderr[-3000:]}"
+    assert proc.returncode == 0, context
+    assert rec["status"] == "finished" and all(c == 0 for c in rec["nodes_exit_codes"].values()), context
+    assert set(rec["nodes_exit_codes"]) == {
+        "quadrotor_sim",
+        "mavlink_bridge",
+        "feature_ingest",
+        "avoidance_decision",
+        "vpc_controller",
+        "resolution_supervisor",
+    }
+    assert rec["encounter"] == enc.to_dict()
+    # The graph really flew offboard: the encounter started once OFFBOARD engaged, every step on setpoints.
+    assert rec["sim"]["start_reason"] == "armed in OFFBOARD", context
+    assert rec["sim"]["steps_own_controller"] == "0", context
+    # Outcome: no collision, the stopping criterion fired, and it agrees with the in-process run.
+    assert rec["collision"] is False and rec["outcome"] == "successful", context
+    assert rec["k_s_s"] is not None, context
+    assert rec["decision"]["branch"] == ref.decision_branch, context
+    assert rec["k_d_s"] == pytest.approx(ref.k_d_s, abs=1e-9), context
+    assert abs(rec["min_range_m"] - ref.min_range_m) < MIN_RANGE_TOL_M, (rec["min_range_m"], ref.min_range_m, context)
+    assert abs(rec["k_s_s"] - ref.k_s_s) < K_S_TOL_S, (rec["k_s_s"], ref.k_s_s, context)
+
+
+class Launch:
+    """The launcher as a subprocess, with its stderr collected by a thread."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen(
+            launcher(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env(), cwd=ROOT
+        )
+        self.err: list[str] = []
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.err.append(line)
+
+    def wait_for(self, pattern: str, timeout_s: float) -> re.Match[str]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in list(self.err):
+                m = re.search(pattern, line)
+                if m:
+                    return m
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"launcher never printed {pattern!r}:\n{''.join(self.err)}")
+
+    def children(self) -> dict[str, int]:
+        line = self.wait_for(r"started .*\(pid \d+\)", 30.0).string
+        return {name: int(pid) for name, pid in re.findall(r"(\w+) \(pid (\d+)\)", line)}
+
+    def log_dir(self) -> Path:
+        return Path(self.wait_for(r"logs (\S+)", 30.0).group(1))
+
+    def wait_encounter_started(self, timeout_s: float = 60.0) -> None:
+        log = self.log_dir() / "quadrotor_sim.log"
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with contextlib.suppress(OSError):
+                if "encounter starts" in log.read_text():
+                    return
+            assert self.proc.poll() is None, "".join(self.err)
+            time.sleep(0.05)
+        raise AssertionError(f"the encounter did not start:\n{''.join(self.err)}")
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
+def test_interrupting_the_launcher_stops_every_node_and_leaves_no_orphans(sig: signal.Signals, tmp_path: Path) -> None:
+    """SIGINT / SIGTERM: the launcher stops its children itself. SIGKILL: it cannot, and the kernel's
+    parent-death signal (PR_SET_PDEATHSIG = SIGTERM, set for every child) stops them instead."""
+    run = Launch("--seed", str(SEED), "--rate", "1", "--duration", "600", "--log-dir", str(tmp_path))
+    kids: dict[str, int] = {}
+    try:
+        kids = run.children()
+        assert len(kids) == 6
+        run.wait_encounter_started()
+        assert all(alive(p) for p in kids.values())
+        run.proc.send_signal(sig)
+        code = run.proc.wait(timeout=40)
+        assert code == {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGKILL: -9}[sig], "".join(run.err)
+        deadline = time.monotonic() + 20.0
+        while any(alive(p) for p in kids.values()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not [n for n, p in kids.items() if alive(p)], "".join(run.err)
+        assert processes_in_groups(set(kids.values())) == []
+    finally:
+        run.kill()
+        for p in kids.values():
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(p, signal.SIGKILL)
+
+
+def test_a_node_that_dies_fails_the_launch_and_the_rest_are_stopped(tmp_path: Path) -> None:
+    run = Launch(
+        "--seed", str(SEED), "--rate", "1", "--duration", "600", "--json", "--quiet", "--log-dir", str(tmp_path)
+    )
+    try:
+        kids = run.children()
+        run.wait_encounter_started()
+        os.kill(kids["vpc_controller"], signal.SIGKILL)
+        assert run.proc.wait(timeout=40) == 1, "".join(run.err)
+        assert run.proc.stdout is not None
+        out = run.proc.stdout.read()
+        rec = json.loads(out.strip().splitlines()[-1])
+        assert rec["status"] == "node_died"
+        assert rec["nodes_exit_codes"]["vpc_controller"] == -signal.SIGKILL
+        assert all(c == 0 for n, c in rec["nodes_exit_codes"].items() if n != "vpc_controller"), rec
+        assert not [n for n, p in kids.items() if alive(p)]
+    finally:
+        run.kill()
