@@ -1,0 +1,309 @@
+"""Graph replay: publish a bag's inputs under ``/clock`` into the running avoidance nodes.
+
+The nodes (``feature_ingest``, ``avoidance_decision``, ``vpc_controller``,
+``resolution_supervisor``) must run with ``use_sim_time`` and must be freshly started (the
+decision is taken once per node lifetime); ``start_nodes=True`` starts them as child processes
+and stops them afterwards. No simulator or MAVLink bridge may run: they publish the same inputs.
+
+Timing: sim time is the inputs' header-stamp time base. For each control step ``t_k = k T_s``
+the replayer publishes the recorded input messages stamped in ``(t_{k-1}, t_k]`` (the original
+CDR bytes; attitude and velocity before the camera frame of the same stamp), waits until
+``feature_ingest`` has published the features of a frame among them (and, for the first ready
+features, until ``avoidance_decision`` has published the reference), then publishes
+``/clock = t_k``, which runs the nodes' control timers, and waits until the supervisor's setpoint
+(and, once avoiding, the VPC output) of ``t_k`` has arrived. Each wait is bounded by 0.25 s of
+wall time. Wall-clock pacing is ``(t_k - t_0) / rate``; a graph slower than that slows the
+replay down (lock step) rather than dropping steps. Everything the nodes publish is captured;
+its log time in the output bag is its header stamp, or the replay clock when it arrived for
+unstamped messages.
+
+Differences from offline replay come from the graph's concurrency: the supervisor's tick may use
+the VPC output of the previous step (the two timers fire on the same clock update), and the
+VPC's features are predicted from the frame's stamp. Expect the same decision and ``k_d``, ``k_s``
+within a few steps, and setpoints within the tolerance stated in the test suite.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from spiral_avoid.bags.offline import Inputs, ReplayInputError, stamp_ns
+from spiral_avoid.bags.reader import Bag
+from spiral_avoid.bags.report import Outputs
+from spiral_avoid.nodes import topics
+
+NODE_MODULES = ("feature_ingest", "avoidance_decision", "vpc_controller", "resolution_supervisor")
+STEP_WAIT_S = 0.25
+# Subscriptions the four nodes make on the replayed topics (see each node's docstring).
+EXPECTED_SUBSCRIBERS = {topics.CAMERA_BEARING.name: 1, topics.ATTITUDE.name: 3, topics.VELOCITY.name: 2}
+EXPECTED_PUBLISHERS = (topics.FEATURES.name, topics.REFERENCE.name, topics.SETPOINT.name, topics.MODE.name)
+
+
+@dataclass
+class GraphResult:
+    """What the graph published during the replay."""
+
+    outputs: Outputs
+    messages: list[tuple[int, str, Any]]
+    decision: dict[str, Any] | None
+    features: int
+    problems: list[str] = field(default_factory=list)
+
+
+def start_node_processes(*, overtaking: bool, params_files: Sequence[str] = ()) -> list[subprocess.Popen[bytes]]:
+    """Start the four avoidance nodes (``use_sim_time``) as child processes; stdout/stderr discarded."""
+    procs: list[subprocess.Popen[bytes]] = []
+    for name in NODE_MODULES:
+        ros_args = ["--ros-args", "-p", "use_sim_time:=true"]
+        for f in params_files:
+            ros_args += ["--params-file", str(f)]
+        if name == "avoidance_decision" and overtaking:
+            ros_args += ["-p", "overtaking:=true"]
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", f"spiral_avoid.nodes.{name}", *ros_args],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ),
+        ))
+    return procs
+
+
+def stop_node_processes(procs: Sequence[subprocess.Popen[bytes]], *, timeout_s: float = 5.0) -> None:
+    """SIGINT each child, then SIGKILL the ones still running after ``timeout_s``."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _decision_dict(msg: Any) -> dict[str, Any]:
+    values = {kv.key: kv.value for kv in msg.values}
+    out: dict[str, Any] = {k: values.get(k) for k in
+                           ("branch", "colatitude_branch", "azimuth_branch", "colatitude_rule", "azimuth_rule")}
+    out["explanation"] = msg.message
+    for k in ("sigma_ref", "gamma_ref", "psi_kd"):
+        try:
+            out[k] = float(values[k])
+        except (KeyError, ValueError):
+            out[k] = None
+    return out
+
+
+def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, start_nodes: bool = False,
+                 settle_s: float = 2.0, discovery_timeout_s: float = 30.0, overtaking: bool = False,
+                 params_files: Sequence[str] = ()) -> GraphResult:
+    """Replay ``inputs`` through the running graph (see the module docstring)."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.utilities import try_shutdown
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64, String
+
+    from spiral_avoid.bags.schemas import msg_class
+    from spiral_avoid.nodes.conversions import time_msg
+
+    if not rate > 0.0 or not math.isfinite(rate):
+        raise ReplayInputError(f"--rate must be a positive number, got {rate}")
+    _ = bag
+    procs = start_node_processes(overtaking=overtaking, params_files=params_files) if start_nodes else []
+    ctx = Context()
+    rclpy.init(context=ctx, args=[])
+    node = rclpy.create_node("spiral_avoid_replay", context=ctx)
+    lock = threading.Lock()
+    state: dict[str, Any] = {"clock_ns": 0, "last_feature_ns": -1, "last_feature_ready": False,
+                             "last_setpoint_ns": -1, "last_vpc_ns": -1}
+    captured: list[tuple[int, str, Any]] = []
+    out = Outputs()
+    decision: dict[str, Any] | None = None
+    features = 0
+    problems: list[str] = []
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    stop = threading.Event()
+    try:
+        clock_pub = node.create_publisher(Clock, topics.CLOCK.name, topics.qos_for(topics.CLOCK))
+        pubs = {t.name: node.create_publisher(msg_class(t.type_name), t.name, topics.qos_for(t))
+                for t in (topics.CAMERA_BEARING, topics.ATTITUDE, topics.VELOCITY)}
+
+        def keep(topic: str, msg: Any, stamped: bool) -> None:
+            with lock:
+                ns = stamp_ns(msg, state["clock_ns"]) if stamped else state["clock_ns"]
+                captured.append((ns, topic, msg))
+
+        def on_features(msg: JointState) -> None:
+            nonlocal features
+            keep(topics.FEATURES.name, msg, True)
+            with lock:
+                features += 1
+                state["last_feature_ns"] = stamp_ns(msg, 0)
+                state["last_feature_ready"] = len(msg.effort) > 0 and msg.effort[0] >= 0.5
+
+        def on_reference(msg: JointState) -> None:
+            keep(topics.REFERENCE.name, msg, True)
+            with lock:
+                if out.k_d is None:
+                    out.k_d = round(stamp_ns(msg, 0) / (dt * 1e9))
+
+        def on_decision(msg: DiagnosticStatus) -> None:
+            nonlocal decision
+            keep(topics.DECISION.name, msg, False)
+            with lock:
+                if decision is None:
+                    decision = _decision_dict(msg)
+                    out.decision_branch = decision["branch"]
+                    out.explanation = msg.message
+
+        def on_mode(msg: String) -> None:
+            keep(topics.MODE.name, msg, False)
+            with lock:
+                k = round(state["clock_ns"] / (dt * 1e9))
+                if not out.mode_changes or out.mode_changes[-1][1] != msg.data:
+                    out.mode_changes.append((k, msg.data))
+                if msg.data == "resolved" and out.k_s is None:
+                    out.k_s = k
+
+        def on_setpoint(msg: JointState) -> None:
+            keep(topics.SETPOINT.name, msg, True)
+            if len(msg.position) >= 2:
+                with lock:
+                    k = round(stamp_ns(msg, 0) / (dt * 1e9))
+                    out.setpoints[k] = (float(msg.position[0]), float(msg.position[1]))
+                    out.setpoint_sources[k] = msg.header.frame_id
+            with lock:
+                state["last_setpoint_ns"] = max(state["last_setpoint_ns"], stamp_ns(msg, 0))
+
+        def on_vpc_output(msg: JointState) -> None:
+            keep(topics.VPC_OUTPUT.name, msg, True)
+            with lock:
+                state["last_vpc_ns"] = max(state["last_vpc_ns"], stamp_ns(msg, 0))
+
+        def on_j_psi(msg: Float64) -> None:
+            keep(topics.J_PSI.name, msg, False)
+
+        def on_diagnostics(msg: DiagnosticArray) -> None:
+            for st in msg.status:
+                if st.name == "resolution_supervisor":
+                    for kv in st.values:
+                        if kv.key == "k_s":
+                            with lock, contextlib.suppress(ValueError):
+                                out.k_s = int(kv.value)
+
+        subs = (
+            (JointState, topics.FEATURES, on_features), (JointState, topics.REFERENCE, on_reference),
+            (DiagnosticStatus, topics.DECISION, on_decision), (String, topics.MODE, on_mode),
+            (JointState, topics.SETPOINT, on_setpoint), (Float64, topics.J_PSI, on_j_psi),
+            (JointState, topics.VPC_OUTPUT, on_vpc_output),
+            (DiagnosticArray, topics.DIAGNOSTICS, on_diagnostics),
+        )
+        for cls, t, cb in subs:
+            node.create_subscription(cls, t.name, cb, topics.qos_for(t))
+        spinner = threading.Thread(target=lambda: _spin(executor, stop), daemon=True)
+        spinner.start()
+
+        t_first = inputs.first_ns
+        dt_ns = round(dt * 1e9)
+        k0 = -(-t_first // dt_ns)
+        k_end = inputs.last_ns // dt_ns
+
+        def publish_clock(ns: int) -> None:
+            with lock:
+                state["clock_ns"] = ns
+            clock_pub.publish(Clock(clock=time_msg(ns * 1e-9)))
+
+        deadline = time.monotonic() + discovery_timeout_s
+        start_ns = max(0, (k0 - 1) * dt_ns)
+        while True:
+            publish_clock(start_ns)
+            missing = [n for n, want in EXPECTED_SUBSCRIBERS.items() if pubs[n].get_subscription_count() < want]
+            missing += [f"a publisher of {n}" for n in EXPECTED_PUBLISHERS if node.count_publishers(n) < 1]
+            if not missing:
+                break
+            for p in procs:
+                if p.poll() is not None:
+                    raise ReplayInputError(f"a node started for the replay exited with status {p.returncode}")
+            if time.monotonic() > deadline:
+                raise ReplayInputError(
+                    f"no running avoidance graph after {discovery_timeout_s:g} s (missing: {', '.join(missing)}); "
+                    "start the nodes with use_sim_time:=true or pass --start-nodes"
+                )
+            time.sleep(0.1)
+        time.sleep(0.5)  # let the nodes' clocks and latched subscriptions settle
+
+        # At equal stamps the attitude and velocity go first, so a frame finds its attitude.
+        streams = [(ns, 0, topics.ATTITUDE.name, m.data) for ns, _, m in inputs.attitudes]
+        streams += [(ns, 1, topics.VELOCITY.name, m.data) for ns, _, m in inputs.velocities]
+        streams += [(ns, 2, topics.CAMERA_BEARING.name, m.data) for ns, _, m in inputs.bearings]
+        streams.sort(key=lambda e: (e[0], e[1]))
+        si = 0
+        wall0 = time.monotonic()
+        for k in range(k0, k_end + 1):
+            t_ns = k * dt_ns
+            target = wall0 + (t_ns - k0 * dt_ns) * 1e-9 / rate
+            delay = target - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            frame_ns: int | None = None
+            while si < len(streams) and streams[si][0] <= t_ns:
+                ns, _, topic, data = streams[si]
+                si += 1
+                pubs[topic].publish(data)
+                if topic == topics.CAMERA_BEARING.name:
+                    frame_ns = ns
+            if frame_ns is not None:
+                fns = frame_ns
+                _wait(lambda fns=fns: bool(state["last_feature_ns"] >= fns), lock)
+                if state["last_feature_ready"] and out.k_d is None:
+                    _wait(lambda: out.k_d is not None, lock)
+            publish_clock(t_ns)
+            _wait(lambda t_ns=t_ns: bool(state["last_setpoint_ns"] >= t_ns), lock)
+            if out.k_d is not None:
+                _wait(lambda t_ns=t_ns: bool(state["last_vpc_ns"] >= t_ns), lock)
+        time.sleep(max(0.0, settle_s))
+    finally:
+        stop.set()
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()  # type: ignore[no-untyped-call]
+        try_shutdown(context=ctx)
+        if procs:
+            stop_node_processes(procs)
+    if decision is None and inputs.bearings:
+        problems.append("the graph published no decision")
+    captured.sort(key=lambda e: e[0])
+    return GraphResult(outputs=out, messages=captured, decision=decision, features=features, problems=problems)
+
+
+def _wait(cond: Any, lock: threading.Lock, timeout_s: float = STEP_WAIT_S) -> bool:
+    """Poll ``cond()`` (under ``lock``) until true or ``timeout_s`` of wall time passed."""
+    end = time.monotonic() + timeout_s
+    while True:
+        with lock:
+            if cond():
+                return True
+        if time.monotonic() >= end:
+            return False
+        time.sleep(0.0002)
+
+
+def _spin(executor: Any, stop: threading.Event) -> None:
+    while not stop.is_set():
+        try:
+            executor.spin_once(timeout_sec=0.05)
+        except Exception:  # context shut down while spinning
+            return

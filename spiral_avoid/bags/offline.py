@@ -1,0 +1,289 @@
+"""Replay inputs: extraction from a bag, and offline replay through the core pipeline.
+
+Inputs (after remapping) are ``/camera/bearing``, ``/vehicle/attitude`` and ``/vehicle/velocity``.
+Their time base is the header stamp (the instant the value belongs to; sim time for bags of this
+project); a topic whose stamps are all zero (never stamped) uses its MCAP log times instead.
+
+Offline replay drives :class:`~spiral_avoid.core.pipeline.AvoidancePipeline` exactly as the
+in-process simulator does: control steps at ``t_k = k T_s`` (absolute ``k = t / T_s`` on the stamp
+clock, as the supervisor node counts them) from the first to the last input stamp; before each
+step every camera frame stamped at or before ``t_k`` is fused, de-rotated with the attitude sample
+nearest its stamp (within ``attitude_max_age_s``, as ``feature_ingest`` pairs them; offline, every
+recorded sample is available, so a frame the live node rejected because its attitude had not
+arrived yet is fused here); the step uses
+the latest attitude (heading, yaw rate) and velocity (z_dot) stamped at or before ``t_k``. Frame
+stamps within 1 us of the control grid are snapped onto it, so a bag of an in-process flight
+replays to the same numbers. No wall clock is involved: the result depends on the bag only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from spiral_avoid.bags.reader import Bag, BagMessage, decode
+from spiral_avoid.bags.schemas import SchemaError, normalize_type, schema_mismatch
+from spiral_avoid.core.decision import Decision
+from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.pipeline import AvoidancePipeline, ControlRecord
+from spiral_avoid.core.rates import FeatureEstimate
+from spiral_avoid.core.supervisor import Mode
+from spiral_avoid.nodes import topics
+from spiral_avoid.nodes.conversions import Attitude, parse_attitude, parse_velocity
+
+REQUIRED = (topics.CAMERA_BEARING, topics.ATTITUDE, topics.VELOCITY)
+USED = frozenset(t.name for t in (
+    *REQUIRED, topics.DECISION, topics.REFERENCE, topics.SETPOINT, topics.MODE, topics.DIAGNOSTICS,
+    topics.ENCOUNTER, topics.TRUTH_OWN, topics.TRUTH_INTRUDER, topics.TRUTH_RANGE,
+))
+"""Topics a replay reads: the inputs, the recorded outputs it compares with, ground truth; others are ignored."""
+SNAP_S = 1e-6
+ATTITUDE_MAX_AGE_S = 0.2
+
+
+class ReplayInputError(Exception):
+    """The bag lacks, or has unusable, replay inputs; the message is one line."""
+
+
+def stamp_ns(msg: Any, log_time_ns: int = 0) -> int:
+    """Header stamp of ``msg`` in ns (``log_time_ns`` is accepted for symmetry and unused)."""
+    _ = log_time_ns
+    st = msg.header.stamp
+    return int(st.sec) * 1_000_000_000 + int(st.nanosec)
+
+
+def parse_map(specs: list[str]) -> dict[str, str]:
+    """``["/old:/new", ...]`` -> ``{"/old": "/new"}``; raises :class:`ReplayInputError` on a bad spec."""
+    out: dict[str, str] = {}
+    for spec in specs:
+        old, sep, new = spec.partition(":")
+        if not sep or not old.startswith("/") or not new.startswith("/"):
+            raise ReplayInputError(f"bad --map {spec!r}: expected /recorded/topic:/contract/topic")
+        out[old] = new
+    return out
+
+
+@dataclass
+class Inputs:
+    """Decoded replay inputs, sorted by stamp."""
+
+    bearings: list[tuple[int, tuple[float, float, float], BagMessage]]
+    attitudes: list[tuple[int, Attitude, BagMessage]]
+    velocities: list[tuple[int, float, BagMessage]]
+    counts: dict[str, int]
+    source_topic: dict[str, str]
+    rejected: dict[str, int] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def first_ns(self) -> int:
+        """Earliest input stamp, ns."""
+        return min(seq[0][0] for seq in (self.bearings, self.attitudes, self.velocities) if seq)
+
+    @property
+    def last_ns(self) -> int:
+        """Latest input stamp, ns."""
+        return max(seq[-1][0] for seq in (self.bearings, self.attitudes, self.velocities) if seq)
+
+
+def resolve_topics(bag: Bag, mapping: Mapping[str, str]) -> tuple[dict[str, str], list[str], list[str]]:
+    """(contract topic -> bag topic, problems, bag topics the replay does not use) after ``mapping``."""
+    problems: list[str] = []
+    source: dict[str, str] = {}
+    for old, new in mapping.items():
+        if old not in bag.topics:
+            problems.append(f"--map {old}:{new}: the bag has no topic {old}")
+        else:
+            source[new] = old
+    for name in bag.topics:
+        if name not in mapping and name not in source:
+            source.setdefault(name, name)
+    used = {source[name] for name in USED if name in source}
+    ignored = sorted(t for t in bag.topics if t not in used)
+    return source, problems, ignored
+
+
+def check_topic(bag: Bag, bag_topic: str, topic: topics.Topic) -> None:
+    """Raise :class:`ReplayInputError` when ``bag_topic`` has the wrong type or schema for ``topic``."""
+    info = bag.topics[bag_topic]
+    want = normalize_type(topic.type_name)
+    name = bag_topic if bag_topic == topic.name else f"{bag_topic} (as {topic.name})"
+    if info.msgtype != want:
+        raise ReplayInputError(f"topic {name} has type {info.msgtype or 'unknown'}, expected {want}")
+    if info.message_encoding and info.message_encoding != "cdr":
+        raise ReplayInputError(f"topic {name} is encoded as {info.message_encoding!r}, expected 'cdr'")
+    if info.schema_encoding not in ("", "ros2msg"):
+        return  # ros2idl and others: checked by decoding only
+    why = schema_mismatch(want, info.definition)
+    if why is not None:
+        raise ReplayInputError(f"topic {name}: wrong schema, {why}")
+
+
+def load_inputs(bag: Bag, mapping: Mapping[str, str] | None = None) -> Inputs:
+    """Decode the replay inputs of ``bag``; raises :class:`ReplayInputError` naming what is missing or wrong."""
+    source, problems, _ = resolve_topics(bag, mapping or {})
+    missing = [t for t in REQUIRED if t.name not in source or bag.topics[source[t.name]].count == 0]
+    if missing:
+        listed = ", ".join(f"{t.name} ({t.type_name})" for t in missing)
+        have = ", ".join(sorted(bag.topics)) or "none"
+        raise ReplayInputError(
+            f"missing replay input(s): {listed}; the bag has: {have} (remap with --map /recorded:/expected)"
+        )
+    for t in REQUIRED:
+        check_topic(bag, source[t.name], t)
+    inp = Inputs([], [], [], {}, {t.name: source[t.name] for t in REQUIRED}, problems=problems)
+    undecodable: dict[str, int] = {}
+    for t in REQUIRED:
+        msgs = bag.on(source[t.name])
+        inp.counts[t.name] = len(msgs)
+        decoded: list[tuple[Any, BagMessage]] = []
+        for m in msgs:
+            try:
+                decoded.append((decode(bag.topics[m.topic].msgtype, m.data), m))
+            except SchemaError:
+                undecodable[t.name] = undecodable.get(t.name, 0) + 1
+        unstamped = bool(decoded) and all(stamp_ns(msg) == 0 for msg, _ in decoded)
+        if unstamped and any(m.log_time_ns for _, m in decoded):
+            inp.problems.append(f"{source[t.name]} has no header stamps: its log times are used instead")
+        for msg, m in decoded:
+            ns = m.log_time_ns if unstamped else stamp_ns(msg)
+            try:
+                if t is topics.CAMERA_BEARING:
+                    v = (float(msg.vector.x), float(msg.vector.y), float(msg.vector.z))
+                    inp.bearings.append((ns, v, m))
+                elif t is topics.ATTITUDE:
+                    inp.attitudes.append((ns, parse_attitude(msg), m))
+                else:
+                    inp.velocities.append((ns, parse_velocity(msg)[1], m))
+            except InvalidInputError:
+                inp.rejected[t.name] = inp.rejected.get(t.name, 0) + 1
+    for name, n in undecodable.items():
+        total = inp.counts[name]
+        if n == total:
+            want = bag.topics[inp.source_topic[name]].msgtype
+            raise ReplayInputError(f"topic {inp.source_topic[name]}: none of its {total} messages deserialize "
+                                   f"as {want} (wrong schema or corrupted data)")
+        inp.problems.append(f"{n} of {total} messages on {inp.source_topic[name]} do not deserialize; skipped")
+    for name, n in inp.rejected.items():
+        inp.problems.append(f"{n} messages on {inp.source_topic[name]} hold NaN/inf or a zero quaternion; skipped")
+    for seq in (inp.bearings, inp.attitudes, inp.velocities):
+        seq.sort(key=lambda e: e[0])
+    if not inp.bearings or not inp.attitudes or not inp.velocities:
+        empty = [t.name for t, seq in zip(REQUIRED, (inp.bearings, inp.attitudes, inp.velocities), strict=True)
+                 if not seq]
+        raise ReplayInputError(f"no usable messages on {', '.join(empty)}")
+    return inp
+
+
+# --- offline replay ----------------------------------------------------------------------------
+
+
+@dataclass
+class FrameOut:
+    """One fused camera frame: time (s) and the filter's estimate (None when rejected)."""
+
+    t: float
+    estimate: FeatureEstimate | None
+
+
+@dataclass
+class ReplayResult:
+    """What a replay produced: control records, frames, decision, k_d, k_s and counters."""
+
+    dt: float
+    records: list[ControlRecord]
+    frames: list[FrameOut]
+    decision: Decision | None
+    k_d: int | None
+    k_s: int | None
+    psi_kd: float | None
+    overtaking: bool
+    frames_accepted: int
+    frames_rejected: int
+    rejections: list[str]
+
+    @property
+    def mode_changes(self) -> list[tuple[int, Mode]]:
+        """(k, new mode) at the first step and at every change."""
+        out: list[tuple[int, Mode]] = []
+        for r in self.records:
+            if not out or out[-1][1] is not r.mode:
+                out.append((r.k, r.mode))
+        return out
+
+    def setpoints(self) -> dict[int, tuple[float, float]]:
+        """k -> (thrust N, yaw-rate command rad/s)."""
+        return {r.k: (r.thrust_n, r.yaw_rate_cmd_radps) for r in self.records}
+
+
+def _nearest_attitude(atts: list[tuple[int, Attitude, BagMessage]], stamps: np.ndarray, t_ns: int,
+                      max_age_s: float) -> Attitude | None:
+    """The attitude sample nearest ``t_ns`` (stamps sorted), or None if none is within ``max_age_s``."""
+    i = int(np.searchsorted(stamps, t_ns))
+    best: tuple[int, Attitude] | None = None
+    for j in (i - 1, i):
+        if 0 <= j < len(atts):
+            gap = abs(int(atts[j][0]) - t_ns)
+            if best is None or gap < best[0]:
+                best = (gap, atts[j][1])
+    if best is None or best[0] * 1e-9 > max_age_s:
+        return None
+    return best[1]
+
+
+def replay_offline(inputs: Inputs, params: Mapping[str, Mapping[str, Any]], *, overtaking: bool = False,
+                   vpc: Any = None) -> ReplayResult:
+    """Run the inputs through a fresh :class:`AvoidancePipeline` (see the module docstring)."""
+    pipe = AvoidancePipeline(params, vpc=vpc)
+    dt = pipe.dt
+    dt_ns = round(dt * 1e9)
+    k0 = -(-inputs.first_ns // dt_ns)
+    k_end = inputs.last_ns // dt_ns
+    att_stamps = np.array([a[0] for a in inputs.attitudes], dtype=np.int64)
+    vel_stamps = np.array([v[0] for v in inputs.velocities], dtype=np.int64)
+    records: list[ControlRecord] = []
+    frames: list[FrameOut] = []
+    fi = 0
+    nb = len(inputs.bearings)
+    for k in range(k0, k_end + 1):
+        t = k * dt
+        t_ns = k * dt_ns
+        while fi < nb and inputs.bearings[fi][0] <= t_ns:
+            f_ns, vec, _ = inputs.bearings[fi]
+            fi += 1
+            kf = round(f_ns / dt_ns)
+            tf = kf * dt if abs(f_ns - kf * dt_ns) <= SNAP_S * 1e9 else f_ns * 1e-9
+            att = _nearest_attitude(inputs.attitudes, att_stamps, f_ns, ATTITUDE_MAX_AGE_S)
+            if att is None:
+                pipe.counters.frames_rejected += 1
+                if len(pipe.counters.rejections) < 100:
+                    pipe.counters.rejections.append(f"t={tf:.3f}: no attitude within {ATTITUDE_MAX_AGE_S} s")
+                frames.append(FrameOut(tf, None))
+                continue
+            frames.append(FrameOut(tf, pipe.on_frame(tf, vec, att.roll, att.pitch, overtaking=overtaking)))
+        ia = int(np.searchsorted(att_stamps, t_ns, side="right")) - 1
+        iv = int(np.searchsorted(vel_stamps, t_ns, side="right")) - 1
+        psi = omega = z_dot = math.nan
+        if ia >= 0:
+            a = inputs.attitudes[ia][1]
+            psi, omega = a.yaw, a.yaw_rate
+        if iv >= 0:
+            z_dot = inputs.velocities[iv][1]
+        records.append(pipe.control_step(k, t, z_dot, psi, omega if math.isfinite(omega) else 0.0))
+    return ReplayResult(
+        dt=dt,
+        records=records,
+        frames=frames,
+        decision=pipe.decision,
+        k_d=pipe.k_d,
+        k_s=pipe.k_s,
+        psi_kd=pipe.supervisor.psi_kd,
+        overtaking=overtaking,
+        frames_accepted=pipe.counters.frames_accepted,
+        frames_rejected=pipe.counters.frames_rejected,
+        rejections=list(pipe.counters.rejections),
+    )

@@ -1,0 +1,251 @@
+"""``recorder``: record topics of the running graph into a rosbag2 MCAP bag.
+
+Usage::
+
+    ros2 run spiral_avoid recorder --out DIR (--all | TOPIC ...) [--exclude REGEX] [--use-sim-time]
+        [--duration S] [--flush-period S] [--chunk-size BYTES] [--ros-args ...]
+    python -m spiral_avoid.bags.recorder ...
+
+Subscribes raw (serialized CDR, never deserialized) to the given topics, or with ``--all`` to
+every topic it discovers (discovery every ``--discovery-period`` s of wall time). Topics of the
+project's contract (:mod:`spiral_avoid.nodes.topics`) are subscribed at start-up with the
+contract's QoS, so nothing published after the recorder is up is missed; other topics when a
+publisher is discovered, with a QoS that matches every publisher (reliable only if all publishers
+are, transient-local, i.e. latched, if all are). Each topic's channel is created at its first
+message with the publishers' offered QoS profiles and type hash as discovered, and its complete
+message definition (:mod:`spiral_avoid.bags.schemas`).
+
+Time base: the MCAP ``log_time`` of a message is the recorder node's clock when the message
+arrived: sim time with ``--use-sim-time`` (or ``-p use_sim_time:=true``), which is what the graph
+uses, so log times match the header stamps (0 until the first ``/clock`` message arrives);
+wall time otherwise. ``publish_time`` is the publisher's DDS source timestamp (wall time, ns), as
+``ros2 bag record`` writes it.
+
+Crash safety (see :mod:`spiral_avoid.bags.writer`): chunks are flushed every ``--flush-period`` s
+of wall time (default 0.5 s); a recorder killed with SIGKILL leaves a readable bag missing at most
+the last flush period. SIGINT/SIGTERM close the bag properly (summary, footer, ``metadata.yaml``).
+Prints ``recording to DIR`` on stdout once subscribed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from spiral_avoid.bags.contract import BY_NAME, qos_from_profile
+from spiral_avoid.bags.schemas import SchemaError, msg_class, normalize_type
+from spiral_avoid.bags.writer import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD_S, BagWriteError, BagWriter, QosDict
+
+NODE_NAME = "recorder"
+SUB_DEPTH = 100
+
+
+def _hash_string(th: Any) -> str:
+    version = int(getattr(th, "version", -1))
+    value = bytes(getattr(th, "value", b""))
+    if version == 1 and any(value):
+        return "RIHS01_" + value.hex()
+    return ""
+
+
+def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclude: str | None = None,
+                       discovery_period_s: float = 0.5, **node_kwargs: Any) -> Any:
+    """Build the recorder node (rclpy imported here so the module imports without a ROS environment)."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.clock import Clock
+    from rclpy.clock_type import ClockType
+    from rclpy.node import Node
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from spiral_avoid.nodes.topics import DIAGNOSTICS, qos_for
+
+    class RecorderNode(Node):
+        """Raw subscriptions to the recorded topics; writes every message to ``writer``."""
+
+        def __init__(self) -> None:
+            super().__init__(NODE_NAME, **node_kwargs)
+            self.writer = writer
+            self.wanted = None if topics is None else list(dict.fromkeys(topics))
+            self.exclude = re.compile(exclude) if exclude else None
+            self.subs: dict[str, Any] = {}
+            self.types: dict[str, str] = {}
+            self.skipped: set[str] = set()
+            self.received = 0
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            for name in self.wanted if self.wanted is not None else list(BY_NAME):
+                t = BY_NAME.get(name)
+                if t is not None and self._selected(name):
+                    self._subscribe(name, t.type_name, qos_for(t))
+            self.discover()
+            self.create_timer(discovery_period_s, self.discover, clock=steady)
+            self.create_timer(max(0.05, writer.flush_period_s / 2.0) if writer.flush_period_s < 1e9 else 1.0,
+                              self.writer.tick, clock=steady)
+            self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS.name, qos_for(DIAGNOSTICS))
+            self.create_timer(1.0, self.report, clock=steady)
+            self.report()
+
+        def report(self) -> None:
+            """Publish the recorder's status on ``/diagnostics`` (so launchers can wait for it)."""
+            st = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.get_name(), hardware_id="spiral_avoid",
+                                  message=f"recording to {self.writer.path}")
+            values = {"messages": str(self.writer.message_count), "topics": str(len(self.writer.topics)),
+                      "flushes": str(self.writer.flushes), "bag": str(self.writer.path)}
+            st.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+            arr = DiagnosticArray(status=[st])
+            arr.header.stamp = self.get_clock().now().to_msg()
+            self.diag_pub.publish(arr)
+
+        def _selected(self, name: str) -> bool:
+            if self.wanted is not None and name not in self.wanted:
+                return False
+            return not (self.exclude is not None and self.exclude.search(name))
+
+        def _log(self) -> Any:
+            return self.get_logger()  # type: ignore[no-untyped-call]
+
+        def discover(self) -> None:
+            """Subscribe to newly discovered topics that have a publisher."""
+            for name, types in self.get_topic_names_and_types():
+                if name in self.subs or name in self.skipped or not self._selected(name):
+                    continue
+                infos = self.get_publishers_info_by_topic(name)
+                if not infos:
+                    continue
+                if len(types) != 1:
+                    self.skipped.add(name)
+                    self._log().warning(f"not recording {name}: several types {types}")
+                    continue
+                self._subscribe(name, types[0], self._matching_qos(infos))
+
+        def _matching_qos(self, infos: list[Any]) -> QoSProfile:
+            reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+            latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
+            return QoSProfile(  # type: ignore[no-untyped-call]
+                history=HistoryPolicy.KEEP_LAST,
+                depth=SUB_DEPTH,
+                reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+            )
+
+        def _subscribe(self, name: str, msgtype: str, qos: QoSProfile) -> None:
+            try:
+                cls = msg_class(msgtype)
+                norm = normalize_type(msgtype)
+            except SchemaError as exc:
+                self.skipped.add(name)
+                self._log().warning(f"not recording {name}: {exc}")
+                return
+            sub_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST,  # type: ignore[no-untyped-call]
+                                 depth=max(SUB_DEPTH, qos.depth),
+                                 reliability=qos.reliability, durability=qos.durability)
+            self.types[name] = norm
+            self.subs[name] = self.create_subscription(cls, name, self._callback(name), sub_qos, raw=True)
+            self._log().info(f"recording {name} ({norm})")
+
+        def _callback(self, topic: str) -> Any:
+            def cb(data: bytes, info: Any) -> None:
+                self.on_message(topic, data, info)
+
+            return cb
+
+        def _open_channel(self, name: str) -> None:
+            infos = self.get_publishers_info_by_topic(name)
+            offered: list[QosDict] = [qos_from_profile(i.qos_profile) for i in infos]
+            hashes = [h for h in (_hash_string(i.topic_type_hash) for i in infos) if h]
+            self.writer.add_topic(name, self.types[name], offered_qos=offered,
+                                  topic_type_hash=hashes[0] if hashes else None)
+
+        def on_message(self, topic: str, data: bytes, info: Any) -> None:
+            """Write one serialized message (log time: node clock)."""
+            if topic not in self.writer.topics:
+                self._open_channel(topic)
+            now = self.get_clock().now().nanoseconds
+            pub = info.get("source_timestamp") if isinstance(info, dict) else None
+            self.writer.write(topic, data, now, publish_time_ns=int(pub) if pub else now)
+            self.received += 1
+
+    return RecorderNode()
+
+
+def _split_argv(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    argv = list(argv)
+    if "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        return argv[:i], argv[i:]
+    return argv, []
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="recorder", description=__doc__.splitlines()[0])
+    ap.add_argument("topics", nargs="*", help="topics to record")
+    ap.add_argument("--all", action="store_true", help="record every discovered topic")
+    ap.add_argument("--out", "-o", required=True, help="bag directory to create (must not exist)")
+    ap.add_argument("--exclude", help="regular expression of topics not to record")
+    ap.add_argument("--use-sim-time", action="store_true", help="log times in sim time (/clock)")
+    ap.add_argument("--duration", type=float, default=0.0, help="stop after this many wall seconds (0: until killed)")
+    ap.add_argument("--flush-period", type=float, default=DEFAULT_FLUSH_PERIOD_S,
+                    help="wall seconds between chunk flushes (crash-loss bound)")
+    ap.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK_SIZE, help="bytes per MCAP chunk (max)")
+    ap.add_argument("--discovery-period", type=float, default=0.5, help="wall seconds between topic discoveries")
+    ap.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none")
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``ros2 run spiral_avoid recorder``; returns 0 on a clean stop, 2 on bad arguments or I/O errors."""
+    raw = list(sys.argv[1:] if argv is None else argv)
+    own, ros_args = _split_argv(raw)
+    args = _parser().parse_args(own)
+    if not args.all and not args.topics:
+        print("error: give topics to record or --all", file=sys.stderr)
+        return 2
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.utilities import ok, try_shutdown
+
+    try:
+        writer = BagWriter(args.out, chunk_size=args.chunk_size, flush_period_s=args.flush_period,
+                           compression=args.compression, custom_data={"spiral_avoid.source": "recorder"})
+    except BagWriteError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    rclpy.init(args=["recorder", *ros_args])
+    node: Any = None
+    status = 0
+    try:
+        overrides = [Parameter("use_sim_time", value=True)] if args.use_sim_time else []  # type: ignore[no-untyped-call]
+        node = make_recorder_node(writer, topics=None if args.all else args.topics, exclude=args.exclude,
+                                  discovery_period_s=args.discovery_period, parameter_overrides=overrides)
+        print(f"recording to {args.out}", flush=True)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        deadline = time.monotonic() + args.duration if args.duration > 0 else None
+        while ok():
+            executor.spin_once(timeout_sec=0.1)
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except BagWriteError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        status = 2
+    finally:
+        try:
+            writer.close()
+        except (BagWriteError, OSError) as exc:
+            print(f"error: closing {args.out}: {exc}", file=sys.stderr)
+            status = 2
+        if node is not None:
+            node.destroy_node()
+        try_shutdown()
+    print(f"recorded {writer.message_count} messages on {len(writer.topics)} topics to {args.out}", flush=True)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

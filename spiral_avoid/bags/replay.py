@@ -1,0 +1,406 @@
+"""``spiral-avoid-replay BAG``: replay a recorded encounter through the avoidance stages.
+
+``BAG`` is a rosbag2 bag directory (``metadata.yaml`` optional) or a bare ``.mcap`` file; bags
+written by ``ros2 bag record`` on a Jazzy machine work as long as they carry the inputs
+``/camera/bearing`` (``geometry_msgs/Vector3Stamped``), ``/vehicle/attitude`` (``sensor_msgs/Imu``)
+and ``/vehicle/velocity`` (``geometry_msgs/TwistStamped``) under these names or remapped with
+``--map /recorded:/expected``. Other topics are ignored (ground truth and the encounter record are
+copied to the output bag).
+
+Modes:
+
+- ``--mode offline`` (default): the core pipeline in-process, as fast as possible, on the inputs'
+  header-stamp time base (:mod:`spiral_avoid.bags.offline`). Deterministic: replaying the same bag
+  twice gives byte-identical output bags and reports.
+- ``--mode graph``: publishes ``/clock`` and the inputs into the running node graph at the recorded
+  timing (``--rate`` times faster) and captures what the nodes publish
+  (:mod:`spiral_avoid.bags.graph`); ``--start-nodes`` starts the four avoidance nodes itself.
+
+Writes a new bag (``--out``, default ``<BAG>_replay_<mode>``; ``--no-bag`` skips it) with the inputs
+and the replayed outputs, prints a summary (``--json``: the JSON report instead) and writes the JSON
+report to ``--report FILE``. Exit status: 0 when the bag was read completely and the replay ran;
+2 with a one-line error when the path is unreadable, the bag is empty, truncated or corrupted
+(what could be read is still replayed and reported), or inputs are missing or of the wrong type.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from spiral_avoid.bags.contract import TRUTH, contract_qos
+from spiral_avoid.bags.offline import (
+    REQUIRED,
+    Inputs,
+    ReplayInputError,
+    ReplayResult,
+    load_inputs,
+    parse_map,
+    replay_offline,
+    resolve_topics,
+)
+from spiral_avoid.bags.reader import Bag, BagReadError, decode, read_bag
+from spiral_avoid.bags.report import (
+    THRUST_TOL_N,
+    YAW_RATE_TOL_RADPS,
+    Outputs,
+    compare,
+    outputs_dict,
+    recorded_outputs,
+    summary_text,
+)
+from spiral_avoid.bags.schemas import SchemaError, serialize
+from spiral_avoid.bags.writer import BagWriteError, BagWriter
+from spiral_avoid.core.errors import SpiralAvoidError
+from spiral_avoid.core.params import load_params, params_dir
+from spiral_avoid.core.supervisor import Mode
+from spiral_avoid.nodes import topics
+
+REPORT_TOPIC = "/replay/report"
+REPLAY_OUTPUTS = (topics.FEATURES, topics.REFERENCE, topics.DECISION, topics.VPC_OUTPUT, topics.MODE, topics.J_PSI,
+                  topics.SETPOINT)
+
+
+def _ns(t: float) -> int:
+    return max(0, round(t * 1e9))
+
+
+def replayed_outputs(res: ReplayResult) -> Outputs:
+    """Offline result -> :class:`Outputs` for comparison."""
+    d = res.decision
+    return Outputs(
+        decision_branch=d.branch if d else None,
+        explanation=d.explanation if d else None,
+        k_d=res.k_d,
+        k_s=res.k_s,
+        mode_changes=[(k, m.value) for k, m in res.mode_changes],
+        setpoints=res.setpoints(),
+    )
+
+
+def encounter_of(bag: Bag) -> dict[str, Any] | None:
+    """The encounter record (``/sim/encounter`` JSON, else ``custom_data``), or None."""
+    info = bag.topics.get(topics.ENCOUNTER.name)
+    texts: list[str] = []
+    if info is not None and info.msgtype == topics.ENCOUNTER.type_name:
+        for m in bag.on(topics.ENCOUNTER.name)[:1]:
+            with contextlib.suppress(SchemaError):
+                texts.append(str(decode(info.msgtype, m.data).data))
+    if "encounter.json" in bag.custom_data:
+        texts.append(bag.custom_data["encounter.json"])
+    for text in texts:
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(doc, dict):
+            return doc
+    return None
+
+
+def min_recorded_range(bag: Bag) -> float | None:
+    """Smallest ``/sim/range`` value in the bag (ground truth), m."""
+    info = bag.topics.get(topics.TRUTH_RANGE.name)
+    if info is None or info.msgtype != topics.TRUTH_RANGE.type_name:
+        return None
+    best: float | None = None
+    for m in bag.on(topics.TRUTH_RANGE.name):
+        try:
+            v = float(decode(info.msgtype, m.data).data)
+        except SchemaError:
+            continue
+        if math.isfinite(v):
+            best = v if best is None else min(best, v)
+    return best
+
+
+def encounter_start_s(bag: Bag) -> float | None:
+    """Sim time at which the encounter started (``quadrotor_sim`` status on ``/diagnostics``), or None."""
+    info = bag.topics.get(topics.DIAGNOSTICS.name)
+    if info is None or info.msgtype != topics.DIAGNOSTICS.type_name:
+        return None
+    for m in bag.on(topics.DIAGNOSTICS.name):
+        try:
+            msg = decode(info.msgtype, m.data)
+        except SchemaError:
+            continue
+        for st in msg.status:
+            if str(st.name).lstrip("/") == "quadrotor_sim":
+                for kv in st.values:
+                    if kv.key == "encounter_start_s" and kv.value:
+                        try:
+                            return float(kv.value)
+                        except ValueError:
+                            pass
+    return None
+
+
+def overtaking_choice(choice: str, recorded: Outputs) -> bool:
+    """``--overtaking``: ``auto`` takes the recorded decision's ``overtaking`` value (else false)."""
+    if choice == "auto":
+        return recorded.decision_values.get("overtaking", "false").lower() == "true"
+    return choice == "true"
+
+
+def build_report(*, bag: Bag, bag_arg: str, mode: str, inputs: Inputs, ignored: list[str], replayed: Outputs,
+                 recorded: Outputs, dt: float, decision: dict[str, Any] | None, overtaking: bool,
+                 frames: Mapping[str, int], problems: list[str], thrust_tol: float, yaw_rate_tol: float,
+                 extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The report as one JSON-friendly dict (no wall-clock values)."""
+    verdict, differences, sp = compare(recorded, replayed, thrust_tol=thrust_tol, yaw_rate_tol=yaw_rate_tol)
+    rng = min_recorded_range(bag)
+    start = encounter_start_s(bag)
+    origin = start or 0.0
+
+    def rel(k: int | None) -> float | None:
+        return None if k is None else k * dt - origin
+
+    report: dict[str, Any] = {
+        "bag": bag_arg,
+        "mode": mode,
+        "truncated": bag.truncated,
+        "corrupted": bag.corrupted,
+        "problems": problems,
+        "inputs": {t.name: inputs.counts.get(t.name, 0) for t in REQUIRED},
+        "input_topics": dict(inputs.source_topic),
+        "ignored_topics": ignored,
+        "encounter": encounter_of(bag),
+        "encounter_start_s": start,
+        "overtaking": overtaking,
+        "control_period_s": dt,
+        "decision": decision,
+        "k_d": replayed.k_d,
+        "k_d_s": rel(replayed.k_d),
+        "k_d_stamp_s": None if replayed.k_d is None else replayed.k_d * dt,
+        "k_s": replayed.k_s,
+        "k_s_s": rel(replayed.k_s),
+        "k_s_stamp_s": None if replayed.k_s is None else replayed.k_s * dt,
+        "mode_changes": [{"k": k, "t_s": k * dt - origin, "mode": m} for k, m in replayed.mode_changes],
+        "frames": dict(frames),
+        "recorded": None if recorded.empty else outputs_dict(recorded, dt, origin),
+        "setpoint_diff": None if sp is None else sp.as_dict(),
+        "tolerance": {"thrust_n": thrust_tol, "yaw_rate_radps": yaw_rate_tol},
+        "verdict": verdict,
+        "differences": differences,
+        "ground_truth": None if rng is None else {"min_range_m": rng},
+    }
+    if extra:
+        report.update(extra)
+    return report
+
+
+def decision_dict(res: ReplayResult) -> dict[str, Any] | None:
+    """JSON form of the offline decision (with psi_kd)."""
+    if res.decision is None:
+        return None
+    d = res.decision.as_dict()
+    d["psi_kd"] = res.psi_kd
+    return d
+
+
+def write_replay_bag(out: Path, *, bag: Bag, inputs: Inputs, outputs: list[tuple[int, str, Any]],
+                     report: Mapping[str, Any], mode: str) -> None:
+    """Write the replay bag: inputs (contract names, stamp-time log times), truth, outputs, report."""
+    from std_msgs.msg import String
+
+    custom = {k: v for k, v in bag.custom_data.items() if k.startswith("encounter.")}
+    custom["spiral_avoid.source"] = f"spiral-avoid-replay --mode {mode} of {bag.path.name}"
+    entries: list[tuple[int, int, str, bytes]] = []
+    seq = 0
+    w = BagWriter(out, custom_data=custom, flush_period_s=math.inf)
+    try:
+        for t in REQUIRED:
+            info = bag.topics[inputs.source_topic[t.name]]
+            w.add_topic(t.name, t.type_name, offered_qos=contract_qos(t), definition=info.definition or None)
+        seq_inputs = ((topics.CAMERA_BEARING, inputs.bearings), (topics.ATTITUDE, inputs.attitudes),
+                      (topics.VELOCITY, inputs.velocities))
+        for t, items in seq_inputs:
+            for ns, _, m in items:
+                entries.append((ns, seq, t.name, m.data))
+                seq += 1
+        for t in TRUTH:
+            truth = bag.topics.get(t.name)
+            if truth is None or truth.msgtype != t.type_name:
+                continue
+            w.add_topic(t.name, t.type_name, offered_qos=contract_qos(t), definition=truth.definition or None)
+            for m in bag.on(t.name):
+                entries.append((m.log_time_ns, seq, t.name, m.data))
+                seq += 1
+        produced = {topic for _, topic, _ in outputs}
+        for t in REPLAY_OUTPUTS:
+            if t.name in produced:
+                w.add_topic(t.name, t.type_name, offered_qos=contract_qos(t))
+        for ns, topic, msg in outputs:
+            entries.append((ns, seq, topic, serialize(msg)))
+            seq += 1
+        entries.sort(key=lambda e: (e[0], e[1]))
+        for ns, _, topic, data in entries:
+            w.write(topic, data, ns)
+        w.add_topic(REPORT_TOPIC, "std_msgs/msg/String", offered_qos=contract_qos(topics.ENCOUNTER))
+        last = entries[-1][0] if entries else 0
+        w.write_msg(REPORT_TOPIC, String(data=json.dumps(report, sort_keys=True)), last)
+    finally:
+        w.close()
+
+
+def offline_outputs(res: ReplayResult) -> list[tuple[int, str, Any]]:
+    """The messages the four nodes would have published for ``res``: (log ns, topic, msg)."""
+    from std_msgs.msg import Float64, String
+
+    from spiral_avoid.nodes.avoidance_decision import decision_status
+    from spiral_avoid.nodes.conversions import features_msg, joint_state
+
+    out: list[tuple[int, str, Any]] = []
+    for f in res.frames:
+        e = f.estimate
+        if e is not None:
+            out.append((_ns(f.t), topics.FEATURES.name,
+                        features_msg(f.t, e.sigma, e.gamma, e.sigma_dot, e.gamma_dot, ready=e.ready, frames=e.frames)))
+    prev: Mode | None = None
+    for r in res.records:
+        ns = _ns(r.t)
+        if res.k_d is not None and r.k == res.k_d and res.decision is not None:
+            psi_kd = float(res.psi_kd or 0.0)
+            d = res.decision
+            out.append((ns, topics.REFERENCE.name,
+                        joint_state(r.t, topics.REFERENCE_NAMES, (d.sigma_ref, d.gamma_ref, psi_kd))))
+            out.append((ns, topics.DECISION.name,
+                        decision_status(d, psi_kd=psi_kd, k_d_s=r.t, overtaking=res.overtaking)))
+        if r.mode is not prev:
+            out.append((ns, topics.MODE.name, String(data=r.mode.value)))
+            prev = r.mode
+        source = "vpc" if r.mode is Mode.AVOIDING and not r.note and not r.fallback else "regular"
+        out.append((ns, topics.SETPOINT.name,
+                    joint_state(r.t, topics.SETPOINT_NAMES, (r.thrust_n, r.yaw_rate_cmd_radps), frame_id=source)))
+        if math.isfinite(r.j_psi):
+            out.append((ns, topics.J_PSI.name, Float64(data=float(r.j_psi))))
+    return out
+
+
+def default_out(bag_path: Path, mode: str) -> Path:
+    """``<bag>_replay_<mode>`` next to the bag (``_2``, ``_3`` ... when taken)."""
+    base = bag_path.with_suffix("") if bag_path.is_file() else bag_path
+    cand = base.parent / f"{base.name}_replay_{mode}"
+    i = 2
+    while cand.exists():
+        cand = base.parent / f"{base.name}_replay_{mode}_{i}"
+        i += 1
+    return cand
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="spiral-avoid-replay", description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bag", help="bag directory or .mcap file")
+    ap.add_argument("--mode", choices=("offline", "graph"), default="offline")
+    ap.add_argument("--rate", type=float, default=1.0, help="graph mode: playback speed factor (default 1)")
+    ap.add_argument("--map", action="append", default=[], metavar="/OLD:/NEW",
+                    help="treat the bag's topic /OLD as /NEW (repeatable)")
+    ap.add_argument("--out", help="output bag directory (default <BAG>_replay_<mode>)")
+    ap.add_argument("--no-bag", action="store_true", help="do not write an output bag")
+    ap.add_argument("--report", metavar="FILE.json", help="write the JSON report here")
+    ap.add_argument("--json", action="store_true", help="print the JSON report instead of the summary")
+    ap.add_argument("--params", action="append", default=[], metavar="FILE.yaml",
+                    help="parameter file layered over the package defaults (repeatable)")
+    ap.add_argument("--overtaking", choices=("auto", "true", "false"), default="auto",
+                    help="overtaking cue for the decision (auto: the recorded decision's value, else false)")
+    ap.add_argument("--thrust-tol", type=float, default=THRUST_TOL_N, help="N, for the verdict")
+    ap.add_argument("--yaw-rate-tol", type=float, default=YAW_RATE_TOL_RADPS, help="rad/s, for the verdict")
+    ap.add_argument("--start-nodes", action="store_true",
+                    help="graph mode: start the four avoidance nodes (use_sim_time) for the replay")
+    ap.add_argument("--settle", type=float, default=2.0, help="graph mode: wall s to wait for outputs at the end")
+    ap.add_argument("--discovery-timeout", type=float, default=30.0,
+                    help="graph mode: wall s to wait for the nodes' subscriptions")
+    return ap
+
+
+def run(args: argparse.Namespace) -> tuple[dict[str, Any], int, str | None]:
+    """Replay per ``args``; returns (report, exit status, one-line error or None)."""
+    mapping = parse_map(args.map)
+    param_files = sorted(params_dir().glob("*.yaml")) + [Path(p) for p in args.params]
+    params = load_params(param_files)
+    dt = float(params["vpc_controller"]["control_period_s"])
+    bag = read_bag(args.bag)
+    if not bag.messages:
+        raise ReplayInputError(f"{args.bag}: the bag holds no messages"
+                               + (f" ({'; '.join(bag.problems)})" if bag.problems else ""))
+    source, _, ignored = resolve_topics(bag, mapping)
+    inputs = load_inputs(bag, mapping)
+    recorded = recorded_outputs(bag, dt, source)
+    overtaking = overtaking_choice(args.overtaking, recorded)
+    problems = list(bag.problems) + inputs.problems
+    if args.mode == "offline":
+        res = replay_offline(inputs, params, overtaking=overtaking)
+        replayed = replayed_outputs(res)
+        outputs = offline_outputs(res)
+        decision = decision_dict(res)
+        frames = {"accepted": res.frames_accepted, "rejected": res.frames_rejected}
+        extra: dict[str, Any] = {}
+    else:
+        from spiral_avoid.bags.graph import replay_graph
+
+        g = replay_graph(inputs, bag, dt=dt, rate=args.rate, start_nodes=args.start_nodes, settle_s=args.settle,
+                         discovery_timeout_s=args.discovery_timeout, overtaking=overtaking, params_files=args.params)
+        replayed, outputs, decision = g.outputs, g.messages, g.decision
+        frames = {"features": g.features}
+        problems += g.problems
+        extra = {"rate": args.rate}
+    report = build_report(bag=bag, bag_arg=args.bag, mode=args.mode, inputs=inputs, ignored=ignored,
+                          replayed=replayed, recorded=recorded, dt=dt, decision=decision, overtaking=overtaking,
+                          frames=frames, problems=problems, thrust_tol=args.thrust_tol,
+                          yaw_rate_tol=args.yaw_rate_tol, extra=extra)
+    if not args.no_bag:
+        out = Path(args.out) if args.out else default_out(Path(args.bag), args.mode)
+        write_replay_bag(out, bag=bag, inputs=inputs, outputs=outputs, report=report, mode=args.mode)
+        report_out = str(out)
+    else:
+        report_out = None
+    error = None
+    if bag.damaged:
+        what = "truncated" if bag.truncated else "corrupted"
+        error = (f"{args.bag}: bag is {what} ({bag.problems[0] if bag.problems else 'damaged'}); "
+                 f"replayed the {sum(report['inputs'].values())} input messages that could be read")
+    report_path = {"output_bag": report_out}
+    return {**report, "_paths": report_path}, (2 if error else 0), error
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point (see the module docstring)."""
+    args = _parser().parse_args(list(argv) if argv is not None else None)
+    try:
+        report, status, error = run(args)
+    except (BagReadError, ReplayInputError, BagWriteError, SpiralAvoidError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"error: {exc.filename or args.bag}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # never a traceback for a bad bag
+        print(f"error: {args.bag}: cannot replay ({type(exc).__name__}: {exc})".splitlines()[0], file=sys.stderr)
+        return 2
+    paths = report.pop("_paths")
+    if args.report:
+        try:
+            Path(args.report).write_text(json.dumps(report, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        except OSError as exc:
+            print(f"error: cannot write {args.report}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+    if args.json:
+        print(json.dumps(report, indent=2, sort_keys=True))
+    else:
+        print(summary_text(report))
+        if paths["output_bag"]:
+            print(f"  output bag: {paths['output_bag']}")
+    if error:
+        print(f"error: {error}", file=sys.stderr)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

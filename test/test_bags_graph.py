@@ -1,0 +1,201 @@
+"""Through the node graph: record a seeded encounter flown by the launcher, and replay bags into the graph.
+
+Tolerance of graph replay against offline replay (stated here, measured on this machine):
+the same decision and ``k_d``; ``k_s`` within 2 control steps; and, up to ``k_s``, the graph's
+setpoint equals the offline setpoint of the same step or of the step before within 0.01 N and
+0.01 rad/s for at least 95 % of the steps. The one-step slack is the graph's own latency: the supervisor and the
+VPC tick on the same ``/clock`` update, so the supervisor usually applies the VPC command of the
+previous step, while the in-process pipeline (and offline replay) applies the command of the
+same step; measured, those commands then agree to ~1e-13. The 0.01 covers regular control after
+``k_s``: it holds the heading it had when it resumed, which is one step later in the graph
+(about 3e-3 rad/s of yaw-rate offset on seed 0).
+"""
+
+from __future__ import annotations
+
+import json
+import select
+import signal
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from bag_fixtures import ROOT, child_env, filtered_copy, flight_bag, mcap_file, python
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.highlevel import AnyReader
+
+from spiral_avoid.bags.reader import read_bag
+from spiral_avoid.bags.replay import main as replay_main
+
+GRAPH_SEED = 0
+GRAPH_DURATION_S = 8.0
+GRAPH_RATE = 2.0
+K_S_SLACK_GRAPH_RUN = 4
+"""Control steps (0.1 s) between the graph's k_s and offline replay's k_s on the graph's own recording."""
+pytestmark = pytest.mark.skipif(not (ROOT / "spiral_avoid" / "launch.py").exists(), reason="no launcher yet")
+
+
+def _wait_for_line(proc: subprocess.Popen[str], text: str, timeout_s: float) -> None:
+    assert proc.stdout is not None
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        ready, _, _ = select.select([proc.stdout], [], [], 0.5)
+        if ready and text in proc.stdout.readline():
+            return
+        assert proc.poll() is None, "process exited early"
+    raise TimeoutError(f"no {text!r} within {timeout_s} s")
+
+
+@pytest.fixture(scope="module")
+def graph_bag(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, dict[str, Any]]]:
+    """The launcher's graph flying a seeded encounter, recorded by our recorder on the graph's domain."""
+    tmp = tmp_path_factory.mktemp("graph")
+    env = child_env()
+    rec = subprocess.Popen(
+        [python(), "-m", "spiral_avoid.bags.recorder", "--out", str(tmp / "bag"), "--all", "--use-sim-time"],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env,
+    )
+    try:
+        _wait_for_line(rec, "recording to", 60.0)
+        launch = subprocess.run(
+            [python(), "-m", "spiral_avoid.launch", "--encounter", "collision", "--seed", str(GRAPH_SEED),
+             "--rate", str(GRAPH_RATE), "--duration", str(GRAPH_DURATION_S), "--domain-id", env["ROS_DOMAIN_ID"],
+             "--json", "--quiet", "--log-dir", str(tmp / "logs")],
+            capture_output=True, text=True, env=env, timeout=240,
+        )
+        assert launch.returncode == 0, launch.stderr[-2000:]
+        outcome = json.loads(launch.stdout.strip().splitlines()[-1])
+    finally:
+        rec.send_signal(signal.SIGINT)
+        rec.wait(timeout=30)
+    assert rec.returncode == 0
+    yield tmp / "bag", outcome
+
+
+def test_graph_recording_is_a_readable_rosbag2_bag(graph_bag: tuple[Path, dict[str, Any]]) -> None:
+    path, _ = graph_bag
+    bag = read_bag(path)
+    assert not bag.damaged
+    for topic in ("/camera/bearing", "/vehicle/attitude", "/vehicle/velocity", "/clock", "/setpoint/active",
+                  "/avoidance/decision", "/avoidance/reference", "/supervisor/mode", "/sim/encounter",
+                  "/sim/range", "/diagnostics"):
+        assert bag.topics[topic].count > 0, topic
+    with AnyReader([path]) as reader:
+        n = sum(1 for conn, _, raw in reader.messages() if reader.deserialize(raw, conn.msgtype) is not None)
+    assert n == len(bag.messages)
+    with mcap_file(path).open("rb") as f:
+        decoded = sum(1 for _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert decoded == len(bag.messages)
+    # log time = the recorder's sim clock at arrival: the sim sends the data of t_k just before /clock = t_k,
+    # so it is one control period behind the stamp, or a few periods ahead if delivery lags
+    lags = []
+    for m in bag.on("/camera/bearing"):
+        st = bag.decode(m).header.stamp
+        lags.append(m.log_time_ns - (st.sec * 10**9 + st.nanosec))
+    lags.sort()
+    assert -25_000_000 <= lags[len(lags) // 2] <= 100_000_000
+
+
+def _stamp(bag: Any, m: Any) -> int:
+    st = bag.decode(m).header.stamp
+    return int(st.sec) * 10**9 + int(st.nanosec)
+
+
+def test_offline_replay_reproduces_the_graph_run(graph_bag: tuple[Path, dict[str, Any]], tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    path, outcome = graph_bag
+    bag = read_bag(path)
+    fused = {_stamp(bag, m) for m in bag.on("/avoidance/features")}
+    rejected = [m for m in bag.on("/camera/bearing") if _stamp(bag, m) not in fused]
+    with capsys.disabled():
+        print(f"\ngraph run: feature_ingest rejected {len(rejected)} of {bag.topics['/camera/bearing'].count} frames")
+    # The recording as it is: offline replay fuses every frame (all attitude samples are known
+    # offline), so it can only detect earlier than the live graph, never later.
+    code = replay_main([str(path), "--no-bag", "--report", str(tmp_path / "r.json")])
+    assert code == 0
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["encounter"]["seed"] == GRAPH_SEED
+    assert rep["encounter_start_s"] == pytest.approx(outcome["encounter_start_sim_s"])
+    assert rep["recorded"]["decision"] == outcome["decision"]["branch"]
+    assert rep["recorded"]["k_d_s"] == pytest.approx(outcome["k_d_s"], abs=1e-9)
+    assert rep["k_d_s"] <= outcome["k_d_s"] + 1e-9
+    # Given the frames the graph fused, offline replay reproduces its decision, k_d and k_s.
+    fused_only = filtered_copy(bag, tmp_path / "fused", lambda m: m.topic != "/camera/bearing"
+                               or _stamp(bag, m) in fused)
+    code = replay_main([str(fused_only), "--no-bag", "--report", str(tmp_path / "f.json")])
+    capsys.readouterr()
+    assert code == 0
+    rep = json.loads((tmp_path / "f.json").read_text())
+    assert rep["decision"]["branch"] == outcome["decision"]["branch"] == rep["recorded"]["decision"]
+    assert rep["k_d_s"] == pytest.approx(outcome["k_d_s"], abs=1e-9)
+    assert rep["k_d"] == rep["recorded"]["k_d"]
+    assert outcome["k_s_s"] is not None
+    assert rep["recorded"]["k_s_s"] == pytest.approx(outcome["k_s_s"], abs=1e-9)
+    # k_s: the graph applies each VPC command one step late, and when its VPC output is late (a
+    # loaded machine) the supervisor flies regular control for that step without evaluating J_psi*,
+    # which can only delay k_s. Offline replay evaluates every step.
+    stale = _supervisor_counter(bag, "dropped_stale_vpc_output")
+    with capsys.disabled():
+        print(f"graph run: k_s graph {rep['recorded']['k_s']}, offline {rep['k_s']}; "
+              f"supervisor steps without a fresh VPC output: {stale}")
+    assert rep["k_s"] <= rep["recorded"]["k_s"] + 2
+    if stale == 0:
+        assert abs(rep["k_s"] - rep["recorded"]["k_s"]) <= K_S_SLACK_GRAPH_RUN
+
+
+def _supervisor_counter(bag: Any, key: str) -> int:
+    """Last value of a resolution_supervisor counter on /diagnostics (0 if never reported)."""
+    value = 0
+    for m in bag.on("/diagnostics"):
+        for st in bag.decode(m).status:
+            if st.name == "resolution_supervisor":
+                for kv in st.values:
+                    if kv.key == key:
+                        value = int(kv.value)
+    return value
+
+
+def _setpoints(path: Path) -> dict[int, tuple[float, float]]:
+    bag = read_bag(path)
+    out = {}
+    for m in bag.on("/setpoint/active"):
+        msg = bag.decode(m)
+        out[round((msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec) / 25e6)] = (
+            float(msg.position[0]), float(msg.position[1]))
+    return out
+
+
+def test_graph_replay_agrees_with_offline_replay(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bag = tmp_path / "flight"
+    flight_bag(bag, duration_s=GRAPH_DURATION_S)
+    code = replay_main([str(bag), "--out", str(tmp_path / "off"), "--report", str(tmp_path / "off.json")])
+    assert code == 0
+    code = replay_main([str(bag), "--mode", "graph", "--start-nodes", "--rate", "50", "--settle", "1.5",
+                        "--out", str(tmp_path / "graph"), "--report", str(tmp_path / "graph.json")])
+    capsys.readouterr()
+    assert code == 0
+    off = json.loads((tmp_path / "off.json").read_text())
+    gr = json.loads((tmp_path / "graph.json").read_text())
+    assert gr["mode"] == "graph" and gr["inputs"] == off["inputs"]
+    assert gr["decision"]["branch"] == off["decision"]["branch"]
+    assert gr["decision"]["sigma_ref"] == pytest.approx(off["decision"]["sigma_ref"], abs=1e-12)
+    assert gr["k_d"] == off["k_d"]
+    assert off["k_s"] is not None and abs(gr["k_s"] - off["k_s"]) <= 2
+    a, g = _setpoints(tmp_path / "off"), _setpoints(tmp_path / "graph")
+    assert len(set(a) & set(g)) >= 0.95 * len(a)
+    # Up to the stop: afterwards regular control holds the heading of the (maybe one step later) k_s.
+    end = min(off["k_s"], gr["k_s"])
+    common = [k for k in g if k in a and k - 1 in a and k <= end]
+
+    def close(x: tuple[float, float], y: tuple[float, float]) -> bool:
+        return abs(x[0] - y[0]) <= 0.01 and abs(x[1] - y[1]) <= 0.01
+
+    matched = sum(1 for k in common if close(g[k], a[k]) or close(g[k], a[k - 1]))
+    with capsys.disabled():
+        print(f"\ngraph replay: {matched}/{len(common)} setpoints up to k_s within tolerance; "
+              f"k_s offline {off['k_s']}, graph {gr['k_s']}")
+    assert matched >= 0.95 * len(common), f"{matched}/{len(common)} steps within tolerance"
