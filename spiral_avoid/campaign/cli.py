@@ -82,7 +82,7 @@ def run_campaign(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed,
         "workers": args.workers,
         "engine": args.engine,
-        "command": " ".join(sys.argv),
+        "command": "spiral-avoid-campaign " + " ".join(getattr(args, "argv", None) or sys.argv[1:]),
     }
     summary = summarise(avoid, base, wall_s=wall, meta=meta)
     write_summary(out / "summary.json", summary)
@@ -115,6 +115,7 @@ def make_plots(
 def main(argv: list[str] | None = None) -> int:
     """Entry point; exit 0 on success, 2 on bad arguments or parameters."""
     args = build_parser().parse_args(argv)
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
     try:
         summary = run_campaign(args)
     except SpiralAvoidError as exc:
