@@ -7,7 +7,8 @@ Runs a closed loop on the VPC's own model (:func:`~spiral_avoid.core.vpc_model.v
 through 70, 80, ..., 120 deg (a new reference every ``--segment`` steps, so the run mixes transients
 and steady tracking). At every step both controllers solve at the same state, each warm-started from
 its own previous solution; only the project's VPC drives the loop. Wall time is measured around the
-Python ``step()`` call of each. Targets: VPC p99 <= 1 ms, VPC median >= 5x faster than IPOPT's, and
+Python ``step()`` call of each; the statistics are over the warm-started steps 1..N-1 (step 0, the
+cold start, is reported separately). Targets: VPC p99 <= 1 ms, VPC median >= 5x faster than IPOPT's, and
 J_s* within 1e-3 relative of IPOPT's wherever both converged. Exit status 0 when all targets pass,
 1 otherwise.
 """
@@ -97,8 +98,12 @@ def run(steps: int, *, segment: int = 120, jit: bool = True) -> dict[str, Any]:
             abs_max = max(abs_max, diff)
             rel_max = max(rel_max, diff / max(abs(ri.cost), 1e-300))
         x = np.asarray(vpc_step(x, r.u, cfg), dtype=float)
-    vpc_s = _summary(t_vpc, it_vpc, ok_vpc)
-    ipopt_s = _summary(t_ipopt, it_ipopt, ok_ipopt)
+    # Step 0 is the cold start (no previous plan): the timing targets are about warm-started steps.
+    warm = slice(1, None) if steps > 1 else slice(None)
+    vpc_s = _summary(t_vpc[warm], it_vpc[warm], ok_vpc)
+    ipopt_s = _summary(t_ipopt[warm], it_ipopt[warm], ok_ipopt)
+    vpc_s["cold_start_ms"] = t_vpc[0] * 1e3
+    ipopt_s["cold_start_ms"] = t_ipopt[0] * 1e3
     speedup = ipopt_s["median_ms"] / vpc_s["median_ms"]
     targets = {
         "vpc_p99_le_1ms": vpc_s["p99_ms"] <= P99_TARGET_MS,
@@ -142,7 +147,7 @@ def _report(res: dict[str, Any]) -> str:
     v, i = res["vpc"], res["ipopt"]
     n = res["steps"]
     lines = [
-        f"spiral_avoid VPC benchmark: {n} warm-started closed-loop steps on the VPC model, "
+        f"spiral_avoid VPC benchmark: {n} closed-loop steps on the VPC model, "
         f"sigma* = {SIGMA_REF_DEG:g} deg, gamma* cycling {GAMMA_REFS_DEG[0]:g}..{GAMMA_REFS_DEG[-1]:g} deg "
         f"every {res['segment_steps']} steps",
         f"build time: VPC {res['build_s']['vpc'] * 1e3:.0f} ms (compiled oracles "
@@ -160,6 +165,10 @@ def _report(res: dict[str, Any]) -> str:
             f"{name:34s} {s['median_ms']:10.3f} {s['p99_ms']:8.3f} {s['min_ms']:8.3f} {s['max_ms']:8.3f} "
             f"{s['mean_iterations']:6.2f} {s['converged']:>5d}/{n:<4d}"
         )
+    lines.append(
+        f"(timings over the {max(n - 1, 1)} warm-started steps; cold first step: VPC {v['cold_start_ms']:.3f} ms, "
+        f"IPOPT {i['cold_start_ms']:.3f} ms; converged counts all {n} steps)"
+    )
     t = res["targets"]
 
     def mark(ok: bool) -> str:

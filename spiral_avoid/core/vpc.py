@@ -18,9 +18,10 @@ term.
 
 Solver choice. Measured on the 2-core Xeon development VM with ``python -m spiral_avoid.bench.vpc
 --steps 1000`` (closed loop on the model, IPOPT solving at the same states in the same run): the
-VPC takes a median of 0.16-0.18 ms and a p99 of 0.30-0.39 ms per warm-started step, timed around
-``step()``, against 6.8-7.0 ms median for CasADi + IPOPT on the identical NLP (exact Hessian, tol
-1e-12), i.e. about 40x faster, with J_s* within 1e-5 relative of IPOPT's at every step. The solver
+VPC takes a median of 0.16-0.19 ms and a p99 of 0.30-0.42 ms per warm-started step, timed around
+``step()`` on an otherwise idle machine, against 6.7-7.3 ms median for CasADi + IPOPT on the
+identical NLP (exact Hessian, tol 1e-12), i.e. about 40x faster, with J_s* within 1e-5 relative of
+IPOPT's at every step. The solver
 is CasADi's ``sqpmethod`` with a Gauss-Newton Hessian given as ``hess_lag`` (the cost is a sum of
 squares, so ``2 J'J`` is positive semi-definite, needs only the residual Jacobian and converges in
 1-2 iterations from the shifted plan, 1.26 on average) and qpOASES as QP solver (online active set,
