@@ -5,10 +5,11 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cksum requirements.txt | cut -d' ' -f1)
 OUT    ?= out
 
-.PHONY: help venv demo test lint typecheck unit bench clean build
+.PHONY: help venv demo demo-inprocess test lint typecheck unit bench clean build
 
 help:
-	@echo "make demo   - run the main job (writes $(OUT)/demo)"
+	@echo "make demo   - one collision encounter through the whole node graph (writes $(OUT)/demo: bag, PNG, logs)"
+	@echo "make demo-inprocess - the in-process head-on demo (writes $(OUT)/demo-inprocess)"
 	@echo "make test   - ruff, mypy and the whole pytest suite"
 	@echo "make bench  - VPC solve-time benchmark (quick mode)"
 
@@ -22,8 +23,17 @@ $(STAMP): requirements.txt
 
 venv: $(STAMP)
 
+# The six node processes over DDS and UDP MAVLink, recorded to a bag and plotted. Seed 13: t_cpa 9.2 s,
+# 24 s of sim time at rate 1 (about 35 s of wall time); resolves without collision, the stop fires.
+DEMO_ARGS ?= --encounter collision --seed 13 --rate 1
+
 demo: $(STAMP)
-	$(PY) -m spiral_avoid.demo --out $(OUT)/demo
+	rm -rf $(OUT)/demo/bag
+	$(PY) -m spiral_avoid.launch $(DEMO_ARGS) --record $(OUT)/demo/bag --plot $(OUT)/demo/flight.png \
+		--log-dir $(OUT)/demo/logs
+
+demo-inprocess: $(STAMP)
+	$(PY) -m spiral_avoid.demo --out $(OUT)/demo-inprocess
 
 lint: $(STAMP)
 	$(PY) -m ruff check spiral_avoid test scripts

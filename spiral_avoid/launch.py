@@ -21,6 +21,24 @@ launcher of its own. It
   ``/avoidance/decision``), ``k_d`` and ``k_s``, collision or not. With ``--json`` the last line of
   stdout is one JSON object (see :func:`outcome_record`).
 
+Recording (``--record DIR``): a seventh child, ``python -m spiral_avoid.bags.recorder --out DIR
+--all --use-sim-time``, started before the nodes with the graph's environment. The simulator
+counts it among ``wait_for_nodes``, so sim time (and with it every message of the run, pre-roll
+included) starts only once the recorder is subscribed and reporting on ``/diagnostics``. It is
+stopped last, with SIGINT, after every node has stopped, so the bag is closed properly (summary,
+footer, ``metadata.yaml``) and holds the nodes' final messages. Its exit status is in
+``nodes_exit_codes`` as ``recorder``; the outcome names the bag and the command that replays it
+(``spiral-avoid-replay DIR``).
+
+Flight plot (``--plot FILE.png``): the monitor also collects ``/sim/own/pose`` and
+``/sim/intruder/pose`` (stamped, one pair per control instant), ``/supervisor/j_psi`` and
+``/supervisor/mode`` (unstamped: each is given the stamp of the setpoint the supervisor published
+just before it in the same step, matched by DDS source timestamp), ``/sim/range`` and ``/clock``.
+The simulator waits for the monitor too (it reports on ``/diagnostics`` once all these topics have
+a matched publisher), so no instant of the encounter is missed. At the end it builds a
+:class:`~spiral_avoid.sim.closed_loop.FlightLog` (:func:`build_flight_log`) and draws it with
+:func:`~spiral_avoid.campaign.plots.plot_flight`.
+
 Start-up sequencing: node start-up is slow (each Python is re-executed once by the ROS wheels'
 bootstrapper, then imports CasADi and builds the VPC), so the simulator holds sim time at 0 until
 every other node has reported on ``/diagnostics`` (``wait_for_nodes``: the node is constructed and
@@ -39,11 +57,14 @@ Exit status: 0 when the encounter finished and every node exited cleanly (status
 from __future__ import annotations
 
 import argparse
+import bisect
 import contextlib
 import ctypes
+import itertools
 import json
 import math
 import os
+import shlex
 import signal
 import socket
 import subprocess
@@ -59,6 +80,7 @@ import numpy as np
 import yaml
 
 from spiral_avoid.core.params import load_params, params_dir
+from spiral_avoid.sim.closed_loop import FlightLog
 from spiral_avoid.sim.encounters import KINDS, Encounter, EncounterConfig, generate_encounter
 
 NODES = (
@@ -71,6 +93,10 @@ NODES = (
 )
 """Every node of the graph; the simulator first so that it is up to hold sim time."""
 SIM = "quadrotor_sim"
+RECORDER = "recorder"
+"""The bag recorder child (``--record``)."""
+MONITOR = "spiral_avoid_launch_monitor"
+"""Node name of the launcher's monitor (it reports on /diagnostics when the sim must wait for it)."""
 COLLISION_RADIUS_M = 0.25
 """Table I: a minimum range below this is a collision (the campaign's rule)."""
 _PR_SET_PDEATHSIG = 1
@@ -116,6 +142,13 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
     """preexec_fn: SIGTERM this child when the launcher dies (Linux ``PR_SET_PDEATHSIG``); nothing else."""
     if _LIBC is not None:
         _LIBC.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+
+
+def graph_topics() -> list[str]:
+    """The contract topics the graph's nodes publish (``/diagnostics`` aside): what a recording must not miss."""
+    from spiral_avoid.nodes import topics
+
+    return [t.name for t in topics.ALL_TOPICS if t.publisher in NODES]
 
 
 def overtaking_at_detection(enc: Encounter, params: Mapping[str, Mapping[str, Any]]) -> bool:
@@ -192,14 +225,23 @@ class GraphConfig:
     """UDP port the bridge listens on (and the sim sends to); None = a free one."""
     sim_overrides: dict[str, Any] = field(default_factory=dict)
     node_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    record_dir: Path | None = None
+    """Record every topic into this rosbag2 bag directory (must not exist yet); None = no recording."""
+    plot_path: Path | None = None
+    """Draw the flight into this PNG at the end; None = no plot."""
 
     @property
     def fly_s(self) -> float:
         return self.encounter.duration_s if self.duration_s is None else float(self.duration_s)
 
+    @property
+    def replay_command(self) -> str | None:
+        """The command that replays the recorded bag (None when not recording)."""
+        return None if self.record_dir is None else f"spiral-avoid-replay {shlex.quote(str(self.record_dir))}"
+
 
 class Graph:
-    """The six node processes of one run: start, watch, stop (no orphans)."""
+    """The six node processes of one run (and the recorder, when recording): start, watch, stop (no orphans)."""
 
     def __init__(self, cfg: GraphConfig) -> None:
         self.cfg = cfg
@@ -210,6 +252,16 @@ class Graph:
         self.offboard_port = cfg.offboard_port or free_udp_port()
         self.children: dict[str, Child] = {}
         self.overrides_file = self.log_dir / "launch_overrides.yaml"
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Every child, in start order: the recorder (when recording) first, then the nodes."""
+        return ((RECORDER,) if self.cfg.record_dir is not None else ()) + NODES
+
+    def waited_for(self) -> list[str]:
+        """What the simulator waits for before sim time starts: every other child (and the monitor when plotting)."""
+        names = [n for n in self.names if n != SIM]
+        return [*names, MONITOR] if self.cfg.plot_path is not None else names
 
     def overrides(self) -> dict[str, Any]:
         """The launcher's per-node parameters (written as a ROS params file)."""
@@ -225,7 +277,7 @@ class Graph:
             "offboard_remote_port": self.offboard_port,
             "gcs_local_port": 0,
             "gcs_remote_port": int(cfg.gcs_port),
-            "wait_for_nodes": ",".join(n for n in NODES if n != SIM),
+            "wait_for_nodes": ",".join(self.waited_for()),
             "startup_timeout_s": float(cfg.startup_timeout_s),
             "wait_for_offboard": True,
             **cfg.sim_overrides,
@@ -240,15 +292,19 @@ class Graph:
         return out
 
     def command(self, name: str) -> list[str]:
+        if name == RECORDER:
+            assert self.cfg.record_dir is not None
+            return [sys.executable, "-m", "spiral_avoid.bags.recorder", "--out", str(self.cfg.record_dir), "--all",
+                    "--use-sim-time", "--wait-for-publishers", ",".join(graph_topics())]
         cmd = [sys.executable, "-m", f"spiral_avoid.nodes.{name}", "--ros-args", "--params-file", str(self.params_file)]
         if name != SIM:
             cmd += ["-p", "use_sim_time:=true"]
         return [*cmd, "--params-file", str(self.overrides_file)]
 
     def start(self) -> None:
-        """Write the overrides and start every node (before any rclpy thread exists in this process)."""
+        """Write the overrides and start every child (before any rclpy thread exists in this process)."""
         self.overrides_file.write_text(yaml.safe_dump(self.overrides(), width=1_000_000, sort_keys=True))
-        for name in NODES:
+        for name in self.names:
             log_path = self.log_dir / f"{name}.log"
             log_file = log_path.open("wb")
             popen = subprocess.Popen(
@@ -270,9 +326,23 @@ class Graph:
         return {n: c.pid for n, c in self.children.items()}
 
     def stop(self, *, grace_s: float = 10.0, term_s: float = 3.0) -> dict[str, int | None]:
-        """SIGINT every live child's process group, wait, then SIGTERM, then SIGKILL; returns the exit codes."""
+        """Stop the nodes, then the recorder (so it records to the end); returns every child's exit code.
+
+        Each group: SIGINT to every live child's process group, wait up to ``grace_s``, then SIGTERM,
+        then SIGKILL.
+        """
+        self._stop([c for n, c in self.children.items() if n != RECORDER], grace_s=grace_s, term_s=term_s)
+        self._stop([c for n, c in self.children.items() if n == RECORDER], grace_s=grace_s, term_s=term_s)
+        for c in self.children.values():
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(c.pid, signal.SIGKILL)  # anything left in the child's group (it had none)
+            c.log_file.close()
+        return {n: c.exit_code for n, c in self.children.items()}
+
+    @staticmethod
+    def _stop(children: Sequence[Child], *, grace_s: float, term_s: float) -> None:
         for sig, wait_s in ((signal.SIGINT, grace_s), (signal.SIGTERM, term_s), (signal.SIGKILL, 5.0)):
-            live = [c for c in self.children.values() if c.poll() is None]
+            live = [c for c in children if c.poll() is None]
             if not live:
                 break
             for c in live:
@@ -283,26 +353,172 @@ class Graph:
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
                 c.poll()
-        for c in self.children.values():
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(c.pid, signal.SIGKILL)  # anything left in the child's group (it had none)
-            c.log_file.close()
-        return {n: c.exit_code for n, c in self.children.items()}
+
+    def recorder_summary(self) -> str | None:
+        """The recorder's last line (``recorded N messages on M topics to DIR``), if it printed one."""
+        c = self.children.get(RECORDER)
+        if c is None:
+            return None
+        lines = [ln for ln in c.tail(40).splitlines() if ln.startswith("recorded ")]
+        return lines[-1] if lines else None
+
+
+# --- the flight plot ---------------------------------------------------------------------------
+
+
+@dataclass
+class FlightSeries:
+    """What the monitor collects for the flight plot (``--plot``).
+
+    ``own`` / ``intruder``: header stamp (sim time, ns) -> NED position (m). ``/supervisor/j_psi``,
+    ``/sim/range`` and ``/supervisor/mode`` carry no stamp: each is kept as ``(source_ns, arrival_s,
+    value)``, the publisher's DDS source timestamp (wall clock, ns; None if the middleware gave none)
+    and the monitor's sim clock when it arrived. ``setpoints``: ``(source_ns, stamp_ns)`` of every
+    ``/setpoint/active``, which the supervisor publishes, stamped ``t_k``, just before the J_psi*
+    and the mode of the same step; ``clock``: ``(source_ns, sim_ns)`` of every ``/clock``.
+    :meth:`step_time_s` and :meth:`sim_time_s` map a source timestamp to a sim time; neither depends on
+    when the message reached the monitor.
+    """
+
+    own: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    intruder: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    clock: list[tuple[int, int]] = field(default_factory=list)
+    setpoints: list[tuple[int, int]] = field(default_factory=list)
+    j_psi: list[tuple[int | None, float, float]] = field(default_factory=list)
+    range_m: list[tuple[int | None, float, float]] = field(default_factory=list)
+    modes: list[tuple[int | None, float, str]] = field(default_factory=list)
+
+    def step_time_s(self, source_ns: int | None, arrival_s: float, *, period_s: float | None = None) -> float:
+        """Time t_k (s) of the supervisor step that published a message at wall time ``source_ns``.
+
+        The stamp of the latest setpoint the supervisor published before it (same callback, so exact
+        whenever the step ran); without one, :meth:`sim_time_s`.
+        """
+        if source_ns is not None and self.setpoints:
+            if any(a > b for a, b in itertools.pairwise(self.setpoints)):
+                self.setpoints.sort()
+            i = bisect.bisect_right(self.setpoints, (source_ns, 2**63)) - 1
+            if i >= 0:
+                return self.setpoints[i][1] * 1e-9
+        return self.sim_time_s(source_ns, arrival_s, period_s=period_s)
+
+    def sim_time_s(self, source_ns: int | None, arrival_s: float, *, period_s: float | None = None) -> float:
+        """Sim time (s) at which a message published at wall time ``source_ns`` was sent.
+
+        Falls back to ``arrival_s`` without a source timestamp or when no ``/clock`` precedes it.
+        With ``period_s``, a stretch of ``/clock`` messages the monitor missed is bridged: the sim
+        publishes one per step, evenly spaced in wall time, so the instant is interpolated.
+        """
+        if source_ns is None or not self.clock:
+            return arrival_s
+        if any(a > b for a, b in itertools.pairwise(self.clock)):
+            self.clock.sort()
+        i = bisect.bisect_right(self.clock, (source_ns, 2**63)) - 1
+        if i < 0:
+            return arrival_s
+        src0, sim0 = self.clock[i]
+        if period_s is not None and i + 1 < len(self.clock):
+            src1, sim1 = self.clock[i + 1]
+            period_ns = round(period_s * 1e9)
+            gap = (sim1 - sim0) // period_ns if period_ns > 0 else 0
+            if gap > 1 and src1 > src0:
+                return (sim0 + min(gap - 1, (gap * (source_ns - src0)) // (src1 - src0)) * period_ns) * 1e-9
+        return sim0 * 1e-9
+
+
+def build_flight_log(
+    series: FlightSeries,
+    *,
+    encounter_start_s: float,
+    dt: float,
+    duration_s: float | None = None,
+    k_d_stamp_s: float | None = None,
+    k_s_stamp_s: float | None = None,
+    min_range_m: float | None = None,
+    t_min_range_s: float | None = None,
+) -> FlightLog:
+    """A :class:`~spiral_avoid.sim.closed_loop.FlightLog` (encounter time) from the graph's series.
+
+    One sample per control instant of the encounter at which both poses arrived (stamps from
+    ``encounter_start_s`` to ``encounter_start_s + duration_s``): ``t`` = stamp - encounter start,
+    ``own``, ``intruder``, ``range_m`` = |intruder - own| (bit-identical to what the sim publishes on
+    ``/sim/range`` for that instant: pairing the unstamped ``/sim/range`` by arrival could be one
+    instant off). ``j_psi``: the value the supervisor published in the step of the sample
+    (:meth:`FlightSeries.step_time_s`; NaN when none). ``mode``: the latest ``/supervisor/mode`` at or before
+    the sample, with the switches to ``avoiding`` and ``resolved`` placed exactly at ``k_d`` and ``k_s``
+    when their stamps are known. ``k_d`` / ``k_s``: indices of the samples at those stamps.
+    ``min_range_m`` / ``t_min_range_s`` (encounter time): the sim's segment-exact values when given,
+    else the sampled minimum.
+    """
+    from spiral_avoid.core.supervisor import Mode
+
+    dt_ns = round(dt * 1e9)
+    start_ns = round(encounter_start_s * 1e9)
+    end_ns = math.inf if duration_s is None else start_ns + round(duration_s * 1e9)
+    stamps = sorted(s for s in series.own if s in series.intruder and start_ns <= s <= end_ns)
+    log = FlightLog(dt=dt)
+    j_by_k = {round(series.step_time_s(src, t, period_s=dt) / dt): v for src, t, v in series.j_psi}
+    changes = []
+    for src, t_arrival, m in series.modes:
+        t = series.step_time_s(src, t_arrival, period_s=dt)
+        if m == Mode.AVOIDING.value and k_d_stamp_s is not None:
+            t = k_d_stamp_s
+        elif m == Mode.RESOLVED.value and k_s_stamp_s is not None:
+            t = k_s_stamp_s
+        changes.append((round(t / dt), Mode(m)))
+    changes.sort(key=lambda c: c[0])
+    for s in stamps:
+        k = round(s / dt_ns)
+        own = np.asarray(series.own[s], dtype=float)
+        intr = np.asarray(series.intruder[s], dtype=float)
+        log.t.append(round((s - start_ns) * 1e-9, 9))
+        log.own.append(own)
+        log.intruder.append(intr)
+        log.range_m.append(float(np.linalg.norm(intr - own)))
+        log.j_psi.append(j_by_k.get(k, math.nan))
+        mode = Mode.REGULAR
+        for kc, m in changes:
+            if kc <= k:
+                mode = m
+        log.mode.append(mode)
+    ks = [round(s / dt_ns) for s in stamps]
+
+    def index(stamp_s: float | None) -> int | None:
+        if stamp_s is None:
+            return None
+        k = round(stamp_s / dt)
+        return ks.index(k) if k in ks else None
+
+    log.k_d, log.k_s = index(k_d_stamp_s), index(k_s_stamp_s)
+    finite = [v for v in log.j_psi if math.isfinite(v)]
+    log.min_j_psi = min(finite) if finite else math.inf
+    if min_range_m is not None and t_min_range_s is not None:
+        log.min_range_m, log.t_min_range_s = float(min_range_m), float(t_min_range_s)
+    elif log.range_m:
+        i = int(np.argmin(log.range_m))
+        log.min_range_m, log.t_min_range_s = log.range_m[i], log.t[i]
+    return log
 
 
 # --- the monitor -------------------------------------------------------------------------------
 
 
 class Monitor:
-    """A node in the launcher process that follows the graph (own rclpy context, no signal handlers)."""
+    """A node in the launcher process that follows the graph (own rclpy context, no signal handlers).
 
-    def __init__(self, *, node_name: str = "spiral_avoid_launch_monitor") -> None:
+    With ``collect_flight`` it also collects the :class:`FlightSeries` of the flight plot and reports
+    on ``/diagnostics`` (status named after the node) so that the simulator can wait for it.
+    """
+
+    def __init__(self, *, node_name: str = MONITOR, collect_flight: bool = False) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+        from geometry_msgs.msg import PoseStamped
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.parameter import Parameter
         from rclpy.signals import SignalHandlerOptions
+        from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64, String
 
@@ -323,7 +539,30 @@ class Monitor:
         self.decision: dict[str, Any] | None = None
         self.reference_stamp: float | None = None
         self.encounter_json: str | None = None
-        for msg_type, topic, cb in (
+        self.callbacks = 0
+        """Messages handled (so :meth:`spin` can drain the queue)."""
+        self.flight: FlightSeries | None = FlightSeries() if collect_flight else None
+        self._diag_pub: Any = None
+        self._next_report = 0.0
+        self._flight_subs: list[Any] = []
+        """Subscriptions the flight plot needs: the monitor reports (and the sim starts) once all are matched."""
+        if self.flight is not None:
+            # Deep queues: the poses come at the control rate and must all arrive.
+            for topic, into in ((topics.TRUTH_OWN, self.flight.own), (topics.TRUTH_INTRUDER, self.flight.intruder)):
+                self._flight_subs.append(self.node.create_subscription(
+                    PoseStamped, topic.name, self._pose_cb(into), topics.stream_qos(topic, depth=200)
+                ))
+            self._flight_subs.append(self.node.create_subscription(
+                JointState, topics.SETPOINT.name, self._on_setpoint,  # type: ignore[arg-type]
+                topics.stream_qos(topics.SETPOINT, depth=200),
+            ))
+            clock_qos = topics.stream_qos(topics.CLOCK, depth=1000)
+            self._flight_subs.append(
+                self.node.create_subscription(Clock, topics.CLOCK.name, self._on_clock, clock_qos)  # type: ignore[arg-type]
+            )
+            self._diag_pub = self.node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS.name,
+                                                        topics.qos_for(topics.DIAGNOSTICS))
+        callbacks: tuple[tuple[Any, Any, Any], ...] = (
             (DiagnosticArray, topics.DIAGNOSTICS, self._on_diag),
             (String, topics.MODE, self._on_mode),
             (Float64, topics.J_PSI, self._on_j_psi),
@@ -331,11 +570,25 @@ class Monitor:
             (DiagnosticStatus, topics.DECISION, self._on_decision),
             (JointState, topics.REFERENCE, self._on_reference),
             (String, topics.ENCOUNTER, self._on_encounter),
-        ):
-            self.node.create_subscription(msg_type, topic.name, cb, topics.qos_for(topic))
+        )
+        for msg_type, topic, cb in callbacks:
+            qos = topics.qos_for(topic) if topic.latched or not collect_flight else topics.stream_qos(topic, depth=200)
+            sub = self.node.create_subscription(msg_type, topic.name, cb, qos)
+            if collect_flight and topic in (topics.J_PSI, topics.MODE, topics.TRUTH_RANGE):
+                self._flight_subs.append(sub)
 
     # callbacks
+    def _pose_cb(self, into: dict[int, tuple[float, float, float]]) -> Any:
+        def cb(msg: Any) -> None:
+            self.callbacks += 1
+            st = msg.header.stamp
+            p = msg.pose.position
+            into[int(st.sec) * 1_000_000_000 + int(st.nanosec)] = (float(p.x), float(p.y), float(p.z))
+
+        return cb
+
     def _on_diag(self, msg: Any) -> None:
+        self.callbacks += 1
         for st in msg.status:
             values = {str(kv.key): str(kv.value) for kv in st.values}
             values["_level"] = str(int.from_bytes(st.level, "little") if isinstance(st.level, bytes) else st.level)
@@ -344,31 +597,78 @@ class Monitor:
             self.diagnostics[name] = values
             self.diag_wall[name] = time.monotonic()
 
-    def _on_mode(self, msg: Any) -> None:
+    def _on_mode(self, msg: Any, info: Any) -> None:
+        self.callbacks += 1
         self.mode = str(msg.data)
         self.mode_sim_t.setdefault(self.mode, self.sim_time_s())
+        if self.flight is not None:
+            self.flight.modes.append((_source_ns(info), self.sim_time_s(), self.mode))
 
-    def _on_j_psi(self, msg: Any) -> None:
+    def _on_j_psi(self, msg: Any, info: Any) -> None:
+        self.callbacks += 1
         self.j_psi = float(msg.data)
         if math.isfinite(self.j_psi):
             self.min_j_psi = min(self.min_j_psi, self.j_psi)
+        if self.flight is not None:
+            self.flight.j_psi.append((_source_ns(info), self.sim_time_s(), self.j_psi))
 
-    def _on_range(self, msg: Any) -> None:
+    def _on_range(self, msg: Any, info: Any) -> None:
+        self.callbacks += 1
         self.range_m = float(msg.data)
+        if self.flight is not None:
+            self.flight.range_m.append((_source_ns(info), self.sim_time_s(), self.range_m))
+
+    def _on_setpoint(self, msg: Any, info: Any) -> None:
+        self.callbacks += 1
+        src = _source_ns(info)
+        if self.flight is not None and src is not None:
+            st = msg.header.stamp
+            self.flight.setpoints.append((src, int(st.sec) * 1_000_000_000 + int(st.nanosec)))
+
+    def _on_clock(self, msg: Any, info: Any) -> None:
+        self.callbacks += 1
+        src = _source_ns(info)
+        if self.flight is not None and src is not None:
+            self.flight.clock.append((src, int(msg.clock.sec) * 1_000_000_000 + int(msg.clock.nanosec)))
 
     def _on_decision(self, msg: Any) -> None:
+        self.callbacks += 1
         values = {str(kv.key): str(kv.value) for kv in msg.values}
         self.decision = {"explanation": str(msg.message), **values}
 
     def _on_reference(self, msg: Any) -> None:
+        self.callbacks += 1
         self.reference_stamp = float(msg.header.stamp.sec) + 1e-9 * float(msg.header.stamp.nanosec)
 
     def _on_encounter(self, msg: Any) -> None:
+        self.callbacks += 1
         self.encounter_json = str(msg.data)
 
     # queries
     def spin(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for a message, then handle whatever else is queued (bounded)."""
         self.executor.spin_once(timeout_sec=timeout_s)
+        for _ in range(500):
+            n = self.callbacks
+            self.executor.spin_once(timeout_sec=0.0)
+            if self.callbacks == n:
+                break
+        if self._diag_pub is not None and time.monotonic() >= self._next_report:
+            self._next_report = time.monotonic() + 0.1
+            if all(s.get_publisher_count() > 0 for s in self._flight_subs):
+                self._next_report += 0.4
+                self._report()
+
+    def _report(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+        assert self.flight is not None
+        st = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.node.get_name(), hardware_id="spiral_avoid",
+                              message="launcher monitor")
+        st.values = [KeyValue(key="poses", value=str(len(self.flight.own)))]
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.node.get_clock().now().to_msg()
+        self._diag_pub.publish(arr)
 
     def sim_time_s(self) -> float:
         return float(self.node.get_clock().now().nanoseconds) * 1e-9
@@ -386,6 +686,15 @@ class Monitor:
             self.executor.shutdown(timeout_sec=1.0)
             self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)  # type: ignore[attr-defined]
+
+
+def _source_ns(info: Any) -> int | None:
+    """The DDS source timestamp (ns, wall clock) of a received message, if the middleware gave one."""
+    try:
+        v = int(info["source_timestamp"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    return v if v > 0 else None
 
 
 def _float(values: Mapping[str, str], key: str) -> float | None:
@@ -409,15 +718,32 @@ def status_line(mon: Monitor, fly_s: float) -> str:
     )
 
 
+def k_s_stamp_of(mon: Monitor, period: float) -> float | None:
+    """Sim time of k_s: the supervisor's reported ``k_s`` (exact), else when ``resolved`` arrived."""
+    sup = mon.diagnostics.get("resolution_supervisor", {})
+    if sup.get("k_s", "").strip().lstrip("-").isdigit():
+        return int(sup["k_s"]) * period
+    return mon.mode_sim_t.get("resolved")
+
+
 def outcome_record(
-    mon: Monitor, graph: Graph, *, status: str, exit_codes: Mapping[str, int | None], wall_s: float
+    mon: Monitor,
+    graph: Graph,
+    *,
+    status: str,
+    exit_codes: Mapping[str, int | None],
+    wall_s: float,
+    plot: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The run's outcome. Times are encounter times (s since the encounter start); ``*_stamp_s`` raw sim time.
 
     Keys: ``status``, ``outcome`` (collision | successful | unsuccessful, the campaign's rule),
     ``min_range_m``, ``t_min_range_s``, ``collision``, ``k_d_s``, ``k_s_s`` (null when it did not
     happen), ``decision`` (branch, explanation, rules, ... from /avoidance/decision; null if none),
-    ``min_j_psi``, ``nodes_exit_codes``, ``encounter`` (the record), the sim's counters and the plumbing.
+    ``min_j_psi``, ``nodes_exit_codes`` (the recorder's too when recording), ``encounter`` (the
+    record), ``bag`` and ``replay_command`` (null unless recording; ``recorder_summary``: the
+    recorder's last line), ``plot`` (``path``, ``samples``, ``k_d``, ``k_s`` indices; null unless
+    plotting), the sim's counters and the plumbing.
     """
     cfg = graph.cfg
     sim = mon.sim()
@@ -426,12 +752,7 @@ def outcome_record(
     t_min = _float(sim, "t_min_range_s")
     period = float(load_params()["resolution_supervisor"]["control_period_s"])
     k_d_stamp = mon.reference_stamp
-    k_s_stamp: float | None = None
-    sup = mon.diagnostics.get("resolution_supervisor", {})
-    if sup.get("k_s", "").strip().lstrip("-").isdigit():
-        k_s_stamp = int(sup["k_s"]) * period
-    elif "resolved" in mon.mode_sim_t:
-        k_s_stamp = mon.mode_sim_t["resolved"]
+    k_s_stamp = k_s_stamp_of(mon, period)
 
     def rel(t: float | None) -> float | None:
         return None if t is None or start is None else round(t - start, 9)
@@ -457,6 +778,10 @@ def outcome_record(
         "decision": mon.decision,
         "min_j_psi": mon.min_j_psi if math.isfinite(mon.min_j_psi) else None,
         "nodes_exit_codes": dict(exit_codes),
+        "bag": None if cfg.record_dir is None else str(cfg.record_dir),
+        "replay_command": cfg.replay_command,
+        "recorder_summary": graph.recorder_summary(),
+        "plot": None if plot is None else dict(plot),
         "encounter": cfg.encounter.to_dict(),
         "duration_s": cfg.fly_s,
         "rate": cfg.rate,
@@ -511,7 +836,54 @@ def print_outcome(rec: Mapping[str, Any], out: IO[str]) -> None:
     )
     bad = {n: c for n, c in rec["nodes_exit_codes"].items() if c != 0}
     print("  nodes: all exited cleanly" if not bad else f"  nodes: NOT clean: {bad}", file=out)
+    if rec.get("bag"):
+        summary = rec.get("recorder_summary")
+        print(f"  bag: {rec['bag']}" + (f" ({summary})" if summary else ""), file=out)
+    plot = rec.get("plot")
+    if plot:
+        if plot.get("path"):
+            print(f"  plot: {plot['path']} ({plot['samples']} samples)", file=out)
+        else:
+            print(f"  plot: not written ({plot.get('error', 'no samples')})", file=out)
     print(f"  logs: {rec['log_dir']}", file=out)
+    if rec.get("replay_command"):
+        print(f"  replay it with: {rec['replay_command']}   "
+              f"(python -m spiral_avoid.bags.replay {shlex.quote(str(rec['bag']))})", file=out)
+
+
+def write_plot(mon: Monitor, graph: Graph) -> dict[str, Any]:
+    """Build the FlightLog of the run from the monitor's series and draw it (``--plot``); returns its summary."""
+    cfg = graph.cfg
+    assert cfg.plot_path is not None
+    params = load_params()
+    dt = float(params["resolution_supervisor"]["control_period_s"])
+    sim = mon.sim()
+    start = _float(sim, "encounter_start_s")
+    if mon.flight is None or start is None:
+        return {"path": None, "samples": 0, "error": "the encounter never started"}
+    log = build_flight_log(
+        mon.flight,
+        encounter_start_s=start,
+        dt=dt,
+        duration_s=cfg.fly_s,
+        k_d_stamp_s=mon.reference_stamp,
+        k_s_stamp_s=k_s_stamp_of(mon, dt),
+        min_range_m=_float(sim, "min_range_m"),
+        t_min_range_s=_float(sim, "t_min_range_s"),
+    )
+    summary: dict[str, Any] = {"path": None, "samples": len(log.t), "k_d": log.k_d, "k_s": log.k_s,
+                               "j_psi_samples": sum(1 for v in log.j_psi if math.isfinite(v)),
+                               "j_psi_received": len(mon.flight.j_psi), "clocks_received": len(mon.flight.clock)}
+    if len(log.t) < 2:
+        return {**summary, "error": f"only {len(log.t)} pose samples arrived"}
+    from spiral_avoid.campaign.plots import plot_flight
+
+    enc = cfg.encounter
+    branch = (mon.decision or {}).get("branch", "no decision")
+    title = (f"graph: {enc.kind} encounter seed {enc.seed} at rate {cfg.rate:g}: {branch}; "
+             f"r_min = {log.min_range_m:.3f} m")
+    plot_flight(log, cfg.plot_path, title=title, epsilon=float(params["resolution_supervisor"]["epsilon"]))
+    return {**summary, "path": str(cfg.plot_path)}
 
 
 # --- main ------------------------------------------------------------------------------------------
@@ -560,7 +932,7 @@ def run_graph(
             file=sys.stderr,
         )
         print("  started " + ", ".join(f"{n} (pid {p})" for n, p in graph.pids().items()), file=sys.stderr, flush=True)
-        mon = monitor_factory() if monitor_factory is not None else Monitor()
+        mon = monitor_factory() if monitor_factory is not None else Monitor(collect_flight=cfg.plot_path is not None)
         budget = timeout_s if timeout_s is not None else cfg.startup_timeout_s + 3.0 * cfg.fly_s / cfg.rate + 60.0
         next_status = 0.0
         while True:
@@ -591,7 +963,7 @@ def run_graph(
                 break
             if phase not in ("running",) and now - t_start > cfg.startup_timeout_s + 15.0:
                 status, code = "startup_timeout", 3
-                missing = sorted(set(NODES) - mon.reported())
+                missing = sorted(set(graph.waited_for()) - mon.reported())
                 print(
                     f"spiral-avoid-launch: the encounter did not start within {cfg.startup_timeout_s:g} s "
                     f"(sim phase {phase or 'unknown'}; silent nodes: {', '.join(missing) or 'none'})",
@@ -621,7 +993,17 @@ def run_graph(
         for s, h in old.items():
             signal.signal(s, h)
     assert mon is not None
-    rec = outcome_record(mon, graph, status=status, exit_codes=exit_codes, wall_s=time.monotonic() - t_start)
+    plot: dict[str, Any] | None = None
+    if cfg.plot_path is not None:
+        try:
+            plot = write_plot(mon, graph)
+        except Exception as exc:  # a failed plot never hides the outcome
+            plot = {"path": None, "samples": 0, "error": f"{type(exc).__name__}: {exc}"}
+        if not plot.get("path"):
+            print(f"spiral-avoid-launch: no plot written: {plot.get('error')}", file=sys.stderr)
+    rec = outcome_record(
+        mon, graph, status=status, exit_codes=exit_codes, wall_s=time.monotonic() - t_start, plot=plot
+    )
     mon.close()
     return code, rec
 
@@ -637,7 +1019,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="encounter time to fly, s (default: the encounter's duration, t_cpa + margin)",
     )
-    ap.add_argument("--record", type=Path, default=None, metavar="DIR", help="record the run into DIR (reserved)")
+    ap.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="record every topic of the run into the rosbag2 (MCAP) bag directory DIR (must not exist)",
+    )
+    ap.add_argument(
+        "--plot", type=Path, default=None, metavar="FILE.png", help="draw the flight (tracks, J_psi*, range) into FILE"
+    )
     ap.add_argument("--json", action="store_true", help="print the outcome as one JSON object on the last line")
     ap.add_argument(
         "--domain-id", type=int, default=None, help="ROS_DOMAIN_ID of the graph (0..101; default 1 + pid %% 100)"
@@ -666,12 +1057,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     params = load_params([args.params_file]) if args.params_file is not None else load_params()
     enc = generate_encounter(args.encounter, args.seed, EncounterConfig.from_params(params["quadrotor_sim"]))
-    if args.record is not None:
-        print(
-            f"spiral-avoid-launch: note: --record {args.record} accepted, but recording is not implemented yet "
-            "in the launcher; nothing is recorded",
-            file=sys.stderr,
-        )
+    if args.record is not None and args.record.exists():
+        print(f"spiral-avoid-launch: --record {args.record}: already exists (the bag directory must be new)",
+              file=sys.stderr)
+        return 2
+    if args.plot is not None and args.plot.suffix.lower() != ".png":
+        print(f"spiral-avoid-launch: --plot {args.plot}: expected a .png file name", file=sys.stderr)
+        return 2
     cfg = GraphConfig(
         encounter=enc,
         rate=float(args.rate),
@@ -681,6 +1073,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         log_dir=args.log_dir,
         startup_timeout_s=float(args.startup_timeout),
         gcs_port=int(args.gcs_port),
+        record_dir=args.record,
+        plot_path=args.plot,
     )
     code, rec = run_graph(cfg, quiet=args.quiet, timeout_s=args.timeout)
     print_outcome(rec, sys.stdout)

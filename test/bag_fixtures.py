@@ -41,7 +41,7 @@ from spiral_avoid.sim.encounters import Encounter, EncounterConfig, generate_enc
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 0
-"""collision encounter 0: decision above/convergent | outside, k_d = 16, k_s = 164 in-process."""
+"""collision encounter 0: decision above/convergent | outside, k_d = 44, k_s = 177 in-process."""
 EPOCH_NS = 1_760_000_000_000_000_000
 """Wall-clock origin of the Jazzy-style bag (Oct 2025), ns."""
 INPUT_TOPICS = ("/camera/bearing", "/vehicle/attitude", "/vehicle/velocity")

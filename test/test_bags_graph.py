@@ -1,28 +1,31 @@
 """Through the node graph: record a seeded encounter flown by the launcher, and replay bags into the graph.
 
 Tolerance of graph replay against offline replay (stated here, measured on this machine):
-the same decision and ``k_d``; ``k_s`` within 2 control steps; and, up to ``k_s``, the graph's
+the same decision and ``k_d``; ``k_s`` within 2 control steps; up to ``k_s``, the graph's
 setpoint equals the offline setpoint of the same step or of the step before within 0.01 N and
-0.01 rad/s for at least 95 % of the steps. The one-step slack is the graph's own latency: the supervisor and the
-VPC tick on the same ``/clock`` update, so the supervisor usually applies the VPC command of the
-previous step, while the in-process pipeline (and offline replay) applies the command of the
-same step; measured, those commands then agree to ~1e-13. The 0.01 covers regular control after
-``k_s``: it holds the heading it had when it resumed, which is one step later in the graph
-(about 3e-3 rad/s of yaw-rate offset on seed 0).
+0.01 rad/s for at least 95 % of the steps; and from ``k_d`` to ``k_s`` it equals the offline setpoint
+of the same step to 1e-9 for at least 95 % of the steps. The supervisor and the VPC tick on the same
+``/clock`` update, and the supervisor waits for the VPC output of its own step (lock step, see
+``resolution_supervisor``), so while avoiding it applies the command of the same step as the
+in-process pipeline (and offline replay) does: measured, every avoiding step of seed 0 (134/134)
+to 1e-9. The one-step slack remains for a step whose wait expired on a loaded machine (it then
+flies the previous step's command). The 0.01 covers regular control: before ``k_d`` the graph's
+heading hold starts from a heading sampled at another step (about 2e-4 rad/s of yaw-rate offset
+on seed 0), and after ``k_s`` it holds the heading it had when it resumed.
 """
 
 from __future__ import annotations
 
 import json
-import select
-import signal
+import shlex
+import struct
 import subprocess
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 from bag_fixtures import ROOT, child_env, filtered_copy, flight_bag, mcap_file, python
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
@@ -39,40 +42,21 @@ K_S_SLACK_GRAPH_RUN = 4
 pytestmark = pytest.mark.skipif(not (ROOT / "spiral_avoid" / "launch.py").exists(), reason="no launcher yet")
 
 
-def _wait_for_line(proc: subprocess.Popen[str], text: str, timeout_s: float) -> None:
-    assert proc.stdout is not None
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        ready, _, _ = select.select([proc.stdout], [], [], 0.5)
-        if ready and text in proc.stdout.readline():
-            return
-        assert proc.poll() is None, "process exited early"
-    raise TimeoutError(f"no {text!r} within {timeout_s} s")
-
-
 @pytest.fixture(scope="module")
 def graph_bag(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, dict[str, Any]]]:
-    """The launcher's graph flying a seeded encounter, recorded by our recorder on the graph's domain."""
+    """The launcher flying a seeded encounter with ``--record`` (and ``--plot``): (bag dir, outcome record)."""
     tmp = tmp_path_factory.mktemp("graph")
     env = child_env()
-    rec = subprocess.Popen(
-        [python(), "-m", "spiral_avoid.bags.recorder", "--out", str(tmp / "bag"), "--all", "--use-sim-time"],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env,
+    launch = subprocess.run(
+        [python(), "-m", "spiral_avoid.launch", "--encounter", "collision", "--seed", str(GRAPH_SEED),
+         "--rate", str(GRAPH_RATE), "--duration", str(GRAPH_DURATION_S), "--domain-id", env["ROS_DOMAIN_ID"],
+         "--record", str(tmp / "bag"), "--plot", str(tmp / "flight.png"),
+         "--json", "--quiet", "--log-dir", str(tmp / "logs")],
+        capture_output=True, text=True, env=env, timeout=240,
     )
-    try:
-        _wait_for_line(rec, "recording to", 60.0)
-        launch = subprocess.run(
-            [python(), "-m", "spiral_avoid.launch", "--encounter", "collision", "--seed", str(GRAPH_SEED),
-             "--rate", str(GRAPH_RATE), "--duration", str(GRAPH_DURATION_S), "--domain-id", env["ROS_DOMAIN_ID"],
-             "--json", "--quiet", "--log-dir", str(tmp / "logs")],
-            capture_output=True, text=True, env=env, timeout=240,
-        )
-        assert launch.returncode == 0, launch.stderr[-2000:]
-        outcome = json.loads(launch.stdout.strip().splitlines()[-1])
-    finally:
-        rec.send_signal(signal.SIGINT)
-        rec.wait(timeout=30)
-    assert rec.returncode == 0
+    assert launch.returncode == 0, launch.stderr[-2000:]
+    outcome = json.loads(launch.stdout.strip().splitlines()[-1])
+    outcome["_stdout"] = launch.stdout
     yield tmp / "bag", outcome
 
 
@@ -105,6 +89,78 @@ def _stamp(bag: Any, m: Any) -> int:
     return int(st.sec) * 10**9 + int(st.nanosec)
 
 
+CONTROL_PERIOD_S = 0.025
+IMAGE_PERIOD_S = 0.1
+
+
+def test_the_launcher_records_the_whole_run_and_its_replay_command_reproduces_the_decision(
+        graph_bag: tuple[Path, dict[str, Any]], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path, outcome = graph_bag
+    # The recorder was a child of the launcher, stopped last and cleanly: a closed bag with its metadata.
+    assert set(outcome["nodes_exit_codes"]) == {"recorder", "quadrotor_sim", "mavlink_bridge", "feature_ingest",
+                                                "avoidance_decision", "vpc_controller", "resolution_supervisor"}
+    assert outcome["nodes_exit_codes"]["recorder"] == 0
+    # The sim waited for the recorder (and the monitor): it started on OFFBOARD, not on a start-up timeout.
+    assert outcome["sim"]["start_reason"] == "armed in OFFBOARD"
+    assert outcome["bag"] == str(path)
+    bag = read_bag(path)
+    assert not bag.damaged and (path / "metadata.yaml").is_file()
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["message_count"] == len(bag.messages)
+    assert outcome["recorder_summary"].startswith(f"recorded {len(bag.messages)} messages")
+    # The encounter: its exact record, and every camera frame from the encounter's first instant on, because
+    # sim time started only once the recorder reported (inputs from the pre-roll are there too).
+    assert json.loads(bag.decode(bag.on("/sim/encounter")[0]).data) == outcome["encounter"]
+    start_ns = round(outcome["encounter_start_sim_s"] * 1e9)
+    frames = sorted(_stamp(bag, m) for m in bag.on("/camera/bearing"))
+    assert len(frames) == int(outcome["sim"]["frames"]) == round(GRAPH_DURATION_S / IMAGE_PERIOD_S)
+    assert frames[0] == start_ns
+    for topic in ("/vehicle/attitude", "/vehicle/velocity"):
+        stamps = sorted(_stamp(bag, m) for m in bag.on(topic))
+        assert stamps[0] < start_ns, topic
+        assert sum(1 for s in stamps if s >= start_ns) >= round(GRAPH_DURATION_S / CONTROL_PERIOD_S), topic
+    # The printed replay command, run as printed, takes the launcher's decision.
+    assert outcome["replay_command"] == f"spiral-avoid-replay {path}"
+    assert f"replay it with: spiral-avoid-replay {path}" in outcome["_stdout"]
+    argv = shlex.split(outcome["replay_command"])
+    code = replay_main([*argv[1:], "--no-bag", "--report", str(tmp_path / "r.json")])
+    capsys.readouterr()
+    assert code == 0
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["decision"]["branch"] == outcome["decision"]["branch"]
+    fused = {_stamp(bag, m) for m in bag.on("/avoidance/features")}
+    if all(f in fused for f in frames):  # the live graph fused every frame: the very same k_d
+        assert rep["k_d_s"] == pytest.approx(outcome["k_d_s"], abs=1e-9)
+    else:
+        assert rep["k_d_s"] <= outcome["k_d_s"] + 1e-9
+
+
+def test_the_launcher_plots_the_flight_from_every_instant(graph_bag: tuple[Path, dict[str, Any]]) -> None:
+    import matplotlib.image
+
+    path, outcome = graph_bag
+    png = path.parent / "flight.png"
+    plot = outcome["plot"]
+    assert plot["path"] == str(png)
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and struct.unpack(">II", data[16:24]) == (1210, 880)
+    assert len(data) > 40_000
+    img = matplotlib.image.imread(png)[:, :, :3]
+    drawn = (img < 0.9).any(axis=2).mean()
+    red = ((img[:, :, 0] > 0.8) & (img[:, :, 1] < 0.3) & (img[:, :, 2] < 0.3)).sum()  # intruder, r_min
+    green = ((img[:, :, 1] > 0.4) & (img[:, :, 0] < 0.2) & (img[:, :, 2] < 0.2)).sum()  # k_s marks
+    assert drawn > 0.03 and red > 500 and green > 200, (drawn, red, green)
+    # One sample per control instant of the encounter (0 .. duration), as the sim published them.
+    bag = read_bag(path)
+    start_ns = round(outcome["encounter_start_sim_s"] * 1e9)
+    own = [s for s in (_stamp(bag, m) for m in bag.on("/sim/own/pose")) if s >= start_ns]
+    assert plot["samples"] == round(GRAPH_DURATION_S / CONTROL_PERIOD_S) + 1 == len(own)
+    assert plot["k_d"] == round(outcome["k_d_s"] / CONTROL_PERIOD_S)
+    assert plot["k_s"] == round(outcome["k_s_s"] / CONTROL_PERIOD_S)
+    # Every J_psi* the supervisor published arrived and landed on the instant of its own step.
+    assert plot["j_psi_received"] == plot["j_psi_samples"] == bag.topics["/supervisor/j_psi"].count, plot
+
+
 def test_offline_replay_reproduces_the_graph_run(graph_bag: tuple[Path, dict[str, Any]], tmp_path: Path,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     path, outcome = graph_bag
@@ -135,9 +191,10 @@ def test_offline_replay_reproduces_the_graph_run(graph_bag: tuple[Path, dict[str
     assert rep["k_d"] == rep["recorded"]["k_d"]
     assert outcome["k_s_s"] is not None
     assert rep["recorded"]["k_s_s"] == pytest.approx(outcome["k_s_s"], abs=1e-9)
-    # k_s: the graph applies each VPC command one step late, and when its VPC output is late (a
-    # loaded machine) the supervisor flies regular control for that step without evaluating J_psi*,
-    # which can only delay k_s. Offline replay evaluates every step.
+    # k_s: the live graph's VPC works on features extrapolated from the last frame and on telemetry, and
+    # when its output of a step is late (a loaded machine) the supervisor flies that step with the previous
+    # step's output, or regular control without evaluating J_psi* when none is fresh, which can only delay
+    # k_s. Offline replay evaluates every step.
     stale = _supervisor_counter(bag, "dropped_stale_vpc_output")
     with capsys.disabled():
         print(f"graph run: k_s graph {rep['recorded']['k_s']}, offline {rep['k_s']}; "
@@ -195,7 +252,11 @@ def test_graph_replay_agrees_with_offline_replay(tmp_path: Path, capsys: pytest.
         return abs(x[0] - y[0]) <= 0.01 and abs(x[1] - y[1]) <= 0.01
 
     matched = sum(1 for k in common if close(g[k], a[k]) or close(g[k], a[k - 1]))
+    # While avoiding, the supervisor steps in lock step with the VPC: the setpoint of the same step, exactly.
+    avoiding = [k for k in common if k >= off["k_d"]]
+    same = sum(1 for k in avoiding if max(abs(g[k][0] - a[k][0]), abs(g[k][1] - a[k][1])) <= 1e-9)
     with capsys.disabled():
-        print(f"\ngraph replay: {matched}/{len(common)} setpoints up to k_s within tolerance; "
-              f"k_s offline {off['k_s']}, graph {gr['k_s']}")
+        print(f"\ngraph replay: {matched}/{len(common)} setpoints up to k_s within tolerance; while avoiding "
+              f"{same}/{len(avoiding)} equal to the same step's to 1e-9; k_s offline {off['k_s']}, graph {gr['k_s']}")
+    assert same >= 0.95 * len(avoiding), f"{same}/{len(avoiding)} avoiding steps equal to the same step's"
     assert matched >= 0.95 * len(common), f"{matched}/{len(common)} steps within tolerance"

@@ -139,3 +139,35 @@ def test_sigkill_loses_at_most_the_last_flush_period(flight: tuple[Bag, Any], tm
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["truncated"] is True
     assert rep["decision"]["branch"] == log.decision.branch and rep["k_d"] == log.k_d
+
+
+def test_status_is_held_back_until_every_awaited_topic_has_a_publisher(tmp_path: Path) -> None:
+    """``--wait-for-publishers``: no /diagnostics report (which ``spiral-avoid-launch --record`` waits for)
+    before each listed topic, in the contract or discovered, has a publisher matched to the recorder."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from node_harness import Harness
+    from std_msgs.msg import String
+
+    from spiral_avoid.bags.recorder import make_recorder_node
+    from spiral_avoid.bags.writer import BagWriter
+    from spiral_avoid.nodes import topics
+
+    writer = BagWriter(tmp_path / "bag")
+    try:
+        with Harness() as h:
+            diags = h.collect(topics.DIAGNOSTICS, DiagnosticArray)
+
+            def reports() -> int:
+                return sum(1 for arr in diags for st in arr.status if st.name == "recorder")
+
+            h.add(make_recorder_node(writer, topics=None, wait_for_publishers=[ENCOUNTER_TOPIC, "/extra/status"],
+                                     discovery_period_s=0.1, context=h.context))
+            h.spin_for(1.2)  # longer than the 1 s report period
+            assert reports() == 0
+            h.probe.create_publisher(String, ENCOUNTER_TOPIC, topics.qos_for(topics.ENCOUNTER))
+            h.spin_for(1.2)
+            assert reports() == 0  # one of two
+            h.probe.create_publisher(String, "/extra/status", 10)
+            assert h.spin_until(lambda: reports() > 0, timeout_s=5.0)
+    finally:
+        writer.close()

@@ -131,3 +131,40 @@ def test_missing_input_is_named(flight: tuple[Path, Any], tmp_path: Path, capsys
     assert err.count("\n") == 1
     assert "missing replay input(s): /vehicle/velocity (geometry_msgs/msg/TwistStamped)" in err
     assert "Traceback" not in err
+
+
+def test_features_in_flight_and_replay_bags_carry_the_decision_rates(flight: tuple[Path, Any], tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """FEATURES are written exactly as feature_ingest publishes them (effort = [ready, frames, decision
+    sigma_dot, decision gamma_dot, rate std]), so avoidance_decision fed from a bag (``ros2 bag play``)
+    decides on the slow decision rates, as in-process, and not on the controller's fast rates."""
+    from spiral_avoid.core.decision import DecisionConfig, decide
+    from spiral_avoid.core.params import load_params
+    from spiral_avoid.nodes.conversions import parse_features
+
+    bag_path, log = flight
+    code, _, err = replay([str(bag_path), "--out", str(tmp_path / "out")], capsys)
+    assert code == 0, err
+    cfg = DecisionConfig.from_params(load_params()["avoidance_decision"])
+    per_bag = []
+    for path in (bag_path, tmp_path / "out"):
+        bag = read_bag(path)
+        msgs = [bag.decode(m) for m in bag.on("/avoidance/features")]
+        assert msgs and all(len(m.effort) == 5 for m in msgs), path
+        feats = [parse_features(m) for m in msgs]
+        first = next(f for f in feats if f.ready)
+        # The decision node takes the first ready features: k_d and the decision of the in-process flight.
+        assert round(first.t / DT) == log.k_d, path
+        d = decide(first.sigma, first.gamma, first.decision_sigma_dot, first.decision_gamma_dot,
+                   overtaking=False, cfg=cfg)
+        assert (d.branch, d.sigma_ref, d.gamma_ref) == (log.decision.branch, log.decision.sigma_ref,
+                                                        log.decision.gamma_ref), path
+        assert 0.0 < first.rate_std <= 0.04
+        assert max(abs(f.decision_sigma_dot - f.sigma_dot) + abs(f.decision_gamma_dot - f.gamma_dot)
+                   for f in feats) > 1e-4  # two filters: the fallback to the fast rates would differ
+        per_bag.append([(f.t, f.decision_sigma_dot, f.decision_gamma_dot, f.rate_std) for f in feats])
+    # Offline replay writes the same FEATURES as the flight (to rounding: it de-rotates with the recorded
+    # attitude quaternion, the flight with the plant's Euler angles).
+    assert len(per_bag[0]) == len(per_bag[1])
+    for a, b in zip(per_bag[0], per_bag[1], strict=True):
+        assert a == pytest.approx(b, rel=0, abs=1e-12)

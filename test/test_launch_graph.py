@@ -6,9 +6,10 @@ Agreement and its tolerance. The graph runs the same plant, camera and noise str
 up to which telemetry sample feature_ingest pairs with a frame, are the features, the first
 detection and the decision; what differs is timing. In-process, the command computed from the state at
 ``t_k`` flies over ``[t_k, t_k+1]``; in the graph the supervisor's timer fires on the same ``/clock``
-as the VPC's, so it usually uses the VPC output of the previous period, and DDS/UDP latency or a
-busy CPU can add another period now and then. That is 0-3 extra control periods (up to 75 ms) of
-command latency. The test first checks, in-process, that this encounter is insensitive to that: with
+as the VPC's and waits (up to half a period of wall time) for the VPC output of its own step, so it
+normally flies the same command, but a VPC output that comes too late, or DDS/UDP latency on a
+busy CPU, can add a period now and then: 0-3 extra control periods (up to 75 ms) of command
+latency at worst. The test first checks, in-process, that this encounter is insensitive to that: with
 +25, +50 and +75 ms of transport delay in the plant the outcome, the branch and k_s stay put and the
 minimum range moves by less than ``MIN_RANGE_TOL_M / 2`` (measured: 0.017 m and 0.025 s at +75 ms).
 The graph must then match the undelayed in-process run with the same decision branch and the same
@@ -19,9 +20,12 @@ rate filter, and on a loaded machine a VPC output now and then arrives too late 
 flies one period of regular control instead. The VPC's command is often saturated (+-10 deg/s), so
 such differences can flip a turn for a few periods and move k_s, the first step after k_d with J_psi* below
 epsilon, by several periods. Measured over repeated runs at rate 1 on this 2-core machine (load
-average 2-7 from other jobs): minimum range 0.734-0.748 m vs 0.742 m in-process, k_s 3.025-3.25 s
-vs 3.0 s. The tolerances are about three and two times those deviations; 0.1 m is also far from
-deciding "collision" (the minimum range is 0.49 m above the 0.25 m collision radius).
+average 2-7 from other jobs): before the supervisor waited for the VPC output of its own step,
+minimum range 0.734-0.748 m vs 0.742 m in-process and k_s 3.025-3.25 s vs 3.0 s; with the lock
+step, 0.74225-0.74231 m and k_s = 3.0 s in every run (4 runs, load average 2-4). The tolerances
+keep the margin of the former (about three and two times its deviations), for a loaded machine;
+0.1 m is also far from deciding "collision" (the minimum range is 0.49 m above the 0.25 m
+collision radius).
 
 Rate: the six Python nodes take about 0.8 of a core per unit of real-time factor together
 (``python -m spiral_avoid.bench.graph``), so on this 2-core machine rate 4-8 is out of reach (the

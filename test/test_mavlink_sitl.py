@@ -269,8 +269,9 @@ def test_gcs_sees_quadrotor_heartbeat_and_live_attitude() -> None:
         yaws = [m.yaw for m in attitudes]
         assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
         assert len(set(yaws)) > 20  # live: the vehicle is turning
-        rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1000.0)
-        assert rate >= 45.0, rate
+        # 50 Hz: the median interval (a stall of the polling thread on a loaded machine re-phases the
+        # stream and stretches one interval; it must not fail the rate)
+        assert 19.0 <= float(np.median(np.diff(stamps))) <= 21.0, stamps
         assert abs(attitudes[-1].yawspeed - vehicle.yaw_rate) < 1e-6
         # the GCS can command over its own link and gets the ACK back on it
         gcs.mav.command_long_send(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
@@ -375,3 +376,26 @@ def test_server_survives_garbage_and_rejects_bad_setpoints(udp_peer: socket.sock
         assert vehicle.last == (None, None)
     finally:
         server.close()
+
+
+def test_time_boot_ms_is_each_control_instant_to_the_millisecond() -> None:
+    """time_boot_ms rounds, so a control instant k * 25 ms is 25 k ms however its seconds were computed
+    (truncation made e.g. 8.075 s = 323 * 25e6 ns / 1e9, or 0.2 s accumulated from 0.025 s steps, one ms
+    early). The client's stamps on SET_ATTITUDE_TARGET round the same way."""
+    from spiral_avoid.mavlink.client import OffboardClient
+
+    server = SitlMavlinkServer(StubVehicle(), offboard_local_port=0, offboard_remote=("127.0.0.1", 9),
+                               clock=lambda: 0.0)
+    client = OffboardClient(0, clock=lambda: 0.0)
+    try:
+        assert server.time_boot_ms(0.35) == client.time_boot_ms(0.35) == 350
+        assert server.time_boot_ms(323 * 25_000_000 / 1e9) == 8075
+        acc = 0.0
+        for k in range(1, 40_000):  # about 17 min of sim time at 40 Hz
+            acc += 0.025
+            ns = k * 25_000_000
+            for t in (ns * 1e-9, ns / 1e9, acc, float(ns // 10**9) + 1e-9 * float(ns % 10**9)):
+                assert server.time_boot_ms(t) == client.time_boot_ms(t) == 25 * k, (k, t)
+    finally:
+        server.close()
+        client.close()

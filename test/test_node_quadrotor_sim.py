@@ -144,6 +144,7 @@ def test_a_ground_station_sees_a_quadrotor_heartbeat_and_live_attitude(harness: 
         assert len(times) >= 20, "ATTITUDE is not streaming"
         steps = np.diff(times)
         assert np.all(steps > 0) and np.median(steps) == 25, steps  # sim-time ms, one sample per 25 ms step
+        assert all(t % 25 == 0 for t in times), times  # each instant on its exact millisecond
     finally:
         gcs.close()
 

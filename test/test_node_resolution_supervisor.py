@@ -4,9 +4,12 @@ J_psi* <= epsilon after k_d, setpoint source switching, stale and fallback VPC o
 from __future__ import annotations
 
 import math
+import time
+from typing import Any
 
 import pytest
-from node_harness import Harness, sim_time_overrides, stamp_s, start_and_interrupt
+from diagnostic_msgs.msg import DiagnosticArray
+from node_harness import Harness, counter, sim_time_overrides, stamp_s, start_and_interrupt
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
@@ -23,10 +26,10 @@ VPC_THRUST, VPC_YAW_RATE = 6.8, 0.1
 
 
 class Rig:
-    def __init__(self, h: Harness) -> None:
+    def __init__(self, h: Harness, **overrides: Any) -> None:
         self.h = h
         self.node = ResolutionSupervisorNode(
-            context=h.context, parameter_overrides=sim_time_overrides(diagnostics_period_s=0.05)
+            context=h.context, parameter_overrides=sim_time_overrides(diagnostics_period_s=0.05, **overrides)
         )
         h.add(self.node)
         self.setpoints: list[JointState] = h.collect(topics.SETPOINT, JointState)
@@ -160,6 +163,75 @@ def test_stale_vpc_output_while_avoiding_gives_regular_setpoint_and_late_mode_su
         late_modes = h.collect(topics.MODE, String, node=late)
         assert h.spin_until(lambda: len(late_modes) == 1)
         assert late_modes[0].data == "avoiding"
+
+
+def test_while_avoiding_a_step_waits_for_the_vpc_output_of_the_same_step() -> None:
+    """In the graph the VPC's output for step k arrives after the supervisor's timer of k fired (same /clock,
+    plus a solve): the step waits for it, so the setpoint of k is the VPC command of k, not of k - 1."""
+    wait_s = 0.2
+    with Harness() as h:
+        rig = Rig(h, vpc_output_wait_s=wait_s)
+        node = rig.node
+        diags = h.collect(topics.DIAGNOSTICS, DiagnosticArray)
+        k_d = 300
+        h.set_time((k_d - 1) * T_S, wait_for=[node])
+        assert h.spin_until(lambda: [m.data for m in rig.modes] == ["regular"])
+        h.publish_reference(k_d * T_S, 1.0, -math.pi / 2, PSI_KD)
+        assert h.spin_until(lambda: node.reference is not None)
+
+        def command(k: int) -> tuple[float, float]:
+            return 6.1 + 0.01 * (k - k_d), 0.02 * (k - k_d + 1)
+
+        def publish_output(k: int) -> None:
+            thrust, yaw_rate = command(k)
+            msg = joint_state(k * T_S, rig.names, [thrust, yaw_rate, 0.5, *([PSI_KD] * 11)])
+            h.publisher(topics.VPC_OUTPUT, JointState).publish(msg)
+
+        def setpoint(k: int) -> JointState | None:
+            return next((m for m in rig.setpoints if stamp_s(m.header.stamp) == pytest.approx(k * T_S)), None)
+
+        def clock_then_output(k: int, *, output: bool = True) -> float:
+            h.publish_velocity(k * T_S, z_dot=0.0)
+            h.publish_attitude(k * T_S, yaw=PSI_KD)
+            assert h.spin_until(lambda: node.velocity is not None and node.velocity[0] == pytest.approx(k * T_S))
+            t0 = time.monotonic()
+            h.set_time(k * T_S, wait_for=[node])
+            h.spin_for(0.03)  # the solve
+            assert setpoint(k) is None, k  # the step is waiting for its VPC output
+            if output:
+                publish_output(k)
+            assert h.spin_until(lambda: setpoint(k) is not None, timeout_s=2.0), k
+            return time.monotonic() - t0
+
+        for k in range(k_d, k_d + 4):
+            clock_then_output(k)
+            sp = setpoint(k)
+            assert sp is not None and sp.header.frame_id == "vpc"
+            assert list(sp.position) == pytest.approx(command(k), abs=1e-12), k
+        assert h.spin_until(lambda: counter(diags, "resolution_supervisor", "setpoints_vpc") == 4)
+        assert counter(diags, "resolution_supervisor", "vpc_output_waits_expired") == 0
+        # No output for this step: after the wait, the step runs with the freshest one (the previous step's).
+        k = k_d + 4
+        elapsed = clock_then_output(k, output=False)
+        sp = setpoint(k)
+        assert sp is not None and list(sp.position) == pytest.approx(command(k - 1), abs=1e-12)
+        assert elapsed >= wait_s
+        assert h.spin_until(lambda: counter(diags, "resolution_supervisor", "vpc_output_waits_expired") == 1)
+        # The next tick before the output: the waiting step runs at once with what there is.
+        k += 1
+        h.publish_velocity(k * T_S, z_dot=0.0)
+        h.publish_attitude(k * T_S, yaw=PSI_KD)
+        h.set_time(k * T_S, wait_for=[node])
+        h.spin_for(0.02)
+        assert setpoint(k) is None
+        h.set_time((k + 1) * T_S, wait_for=[node])
+        assert h.spin_until(lambda: setpoint(k) is not None, timeout_s=wait_s / 2)
+        assert list(setpoint(k).position) == pytest.approx(command(k - 2), abs=1e-12)  # type: ignore[union-attr]
+        publish_output(k + 1)
+        assert h.spin_until(lambda: setpoint(k + 1) is not None)
+        assert list(setpoint(k + 1).position) == pytest.approx(command(k + 1), abs=1e-12)  # type: ignore[union-attr]
+        assert h.spin_until(lambda: counter(diags, "resolution_supervisor", "vpc_output_waits_expired") == 2)
+        assert [m.data for m in rig.modes] == ["regular", "avoiding"]
 
 
 def test_executable_starts_and_stops_on_sigint() -> None:

@@ -131,7 +131,7 @@ class RecordingPipeline:
 
     def on_frame(self, t: float, bearing_cam: Any, roll: float, pitch: float, *,
                  overtaking: bool = False) -> FeatureEstimate | None:
-        from spiral_avoid.nodes.conversions import features_msg
+        from spiral_avoid.nodes.conversions import features_msg_from_estimate
 
         self._emit_state(t)
         b = np.asarray(bearing_cam, dtype=float).reshape(-1)
@@ -140,9 +140,8 @@ class RecordingPipeline:
         msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in b)
         self.w.write_msg(topics.CAMERA_BEARING.name, msg, _ns(t))
         est = self.inner.on_frame(t, bearing_cam, roll, pitch, overtaking=overtaking)
-        if est is not None:
-            f = features_msg(t, est.sigma, est.gamma, est.sigma_dot, est.gamma_dot, ready=est.ready, frames=est.frames)
-            self.w.write_msg(topics.FEATURES.name, f, _ns(t))
+        if est is not None:  # exactly what feature_ingest publishes (decision rates and rate std included)
+            self.w.write_msg(topics.FEATURES.name, features_msg_from_estimate(est), _ns(t))
         return est
 
     def control_step(self, k: int, t: float, z_dot: float, psi: float, omega: float) -> ControlRecord:

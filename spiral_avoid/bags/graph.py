@@ -17,10 +17,12 @@ replay down (lock step) rather than dropping steps. Everything the nodes publish
 its log time in the output bag is its header stamp, or the replay clock when it arrived for
 unstamped messages.
 
-Differences from offline replay come from the graph's concurrency: the supervisor's tick may use
-the VPC output of the previous step (the two timers fire on the same clock update), and the
-VPC's features are predicted from the frame's stamp. Expect the same decision and ``k_d``, ``k_s``
-within a few steps, and setpoints within the tolerance stated in the test suite.
+Differences from offline replay come from the graph's concurrency and the nodes' own conventions:
+the supervisor waits for the VPC output of its own step only up to ``vpc_output_wait_s`` (then it
+uses the previous step's), the VPC's features are predicted from the frame's stamp, and regular
+control's heading hold starts at the node's first tick. Expect the same decision and ``k_d``,
+``k_s`` within a few steps, and setpoints within the tolerance stated in the test suite (while
+avoiding, normally the offline setpoint of the same step to rounding).
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@
 Usage::
 
     ros2 run spiral_avoid recorder --out DIR (--all | TOPIC ...) [--exclude REGEX] [--use-sim-time]
-        [--duration S] [--flush-period S] [--chunk-size BYTES] [--ros-args ...]
+        [--duration S] [--flush-period S] [--chunk-size BYTES] [--wait-for-publishers T1,T2,...]
+        [--ros-args ...]
     python -m spiral_avoid.bags.recorder ...
 
 Subscribes raw (serialized CDR, never deserialized) to the given topics, or with ``--all`` to
@@ -25,6 +26,12 @@ Crash safety (see :mod:`spiral_avoid.bags.writer`): chunks are flushed every ``-
 of wall time (default 0.5 s); a recorder killed with SIGKILL leaves a readable bag missing at most
 the last flush period. SIGINT/SIGTERM close the bag properly (summary, footer, ``metadata.yaml``).
 Prints ``recording to DIR`` on stdout once subscribed.
+
+Status: ``/diagnostics`` (status named ``recorder``: bag, messages, topics, flushes) every second.
+With ``--wait-for-publishers`` the first report is held back until every listed topic has a
+publisher matched to the recorder's subscription (checked every 0.1 s of wall time), so a
+launcher that waits for the recorder's report (``spiral-avoid-launch --record``) starts the run
+only once nothing the graph publishes can be missed.
 """
 
 from __future__ import annotations
@@ -53,7 +60,8 @@ def _hash_string(th: Any) -> str:
 
 
 def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclude: str | None = None,
-                       discovery_period_s: float = 0.5, **node_kwargs: Any) -> Any:
+                       discovery_period_s: float = 0.5, wait_for_publishers: Sequence[str] = (),
+                       **node_kwargs: Any) -> Any:
     """Build the recorder node (rclpy imported here so the module imports without a ROS environment)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.clock import Clock
@@ -75,6 +83,8 @@ def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclu
             self.types: dict[str, str] = {}
             self.skipped: set[str] = set()
             self.received = 0
+            self.waiting_for = [t for t in dict.fromkeys(wait_for_publishers) if t]
+            """Topics that must have a matched publisher before the first /diagnostics report."""
             steady = Clock(clock_type=ClockType.STEADY_TIME)
             for name in self.wanted if self.wanted is not None else list(BY_NAME):
                 t = BY_NAME.get(name)
@@ -86,10 +96,28 @@ def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclu
                               self.writer.tick, clock=steady)
             self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS.name, qos_for(DIAGNOSTICS))
             self.create_timer(1.0, self.report, clock=steady)
+            if self.waiting_for:
+                self._log().info(f"reporting on /diagnostics once these topics have a publisher: "
+                                 f"{', '.join(self.waiting_for)}")
+                self.ready_timer = self.create_timer(0.1, self.check_ready, clock=steady)
             self.report()
+
+        def unmatched(self) -> list[str]:
+            """Topics of ``--wait-for-publishers`` without a publisher matched to our subscription yet."""
+            return [t for t in self.waiting_for if t not in self.subs or self.subs[t].get_publisher_count() < 1]
+
+        def check_ready(self) -> None:
+            """Report as soon as every awaited topic has a matched publisher."""
+            if not self.unmatched():
+                self._log().info(f"every awaited topic has a publisher ({len(self.waiting_for)}): reporting")
+                self.waiting_for = []
+                self.destroy_timer(self.ready_timer)
+                self.report()
 
         def report(self) -> None:
             """Publish the recorder's status on ``/diagnostics`` (so launchers can wait for it)."""
+            if self.waiting_for:
+                return
             st = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.get_name(), hardware_id="spiral_avoid",
                                   message=f"recording to {self.writer.path}")
             values = {"messages": str(self.writer.message_count), "topics": str(len(self.writer.topics)),
@@ -192,6 +220,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK_SIZE, help="bytes per MCAP chunk (max)")
     ap.add_argument("--discovery-period", type=float, default=0.5, help="wall seconds between topic discoveries")
     ap.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none")
+    ap.add_argument("--wait-for-publishers", default="", metavar="T1,T2,...",
+                    help="report on /diagnostics only once each of these topics has a matched publisher")
     return ap
 
 
@@ -220,13 +250,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         overrides = [Parameter("use_sim_time", value=True)] if args.use_sim_time else []  # type: ignore[no-untyped-call]
         node = make_recorder_node(writer, topics=None if args.all else args.topics, exclude=args.exclude,
-                                  discovery_period_s=args.discovery_period, parameter_overrides=overrides)
+                                  discovery_period_s=args.discovery_period,
+                                  wait_for_publishers=[t.strip() for t in args.wait_for_publishers.split(",")],
+                                  parameter_overrides=overrides)
         print(f"recording to {args.out}", flush=True)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         deadline = time.monotonic() + args.duration if args.duration > 0 else None
         while ok():
-            executor.spin_once(timeout_sec=0.1)
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except (KeyboardInterrupt, ExternalShutdownException, BagWriteError):
+                raise
+            except Exception:
+                if ok():
+                    raise
+                break  # the shutdown race of a signal during take_message (see nodes.common.run_node)
             if deadline is not None and time.monotonic() >= deadline:
                 break
     except (KeyboardInterrupt, ExternalShutdownException):

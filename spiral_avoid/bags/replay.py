@@ -254,14 +254,13 @@ def offline_outputs(res: ReplayResult) -> list[tuple[int, str, Any]]:
     from std_msgs.msg import Float64, String
 
     from spiral_avoid.nodes.avoidance_decision import decision_status
-    from spiral_avoid.nodes.conversions import features_msg, joint_state
+    from spiral_avoid.nodes.conversions import features_msg_from_estimate, joint_state
 
     out: list[tuple[int, str, Any]] = []
     for f in res.frames:
         e = f.estimate
-        if e is not None:
-            out.append((_ns(f.t), topics.FEATURES.name,
-                        features_msg(f.t, e.sigma, e.gamma, e.sigma_dot, e.gamma_dot, ready=e.ready, frames=e.frames)))
+        if e is not None:  # as feature_ingest publishes them: decision rates and rate std included
+            out.append((_ns(f.t), topics.FEATURES.name, features_msg_from_estimate(e)))
     prev: Mode | None = None
     for r in res.records:
         ns = _ns(r.t)

@@ -23,9 +23,10 @@ Brings the graph up with :mod:`spiral_avoid.launch` and flies ``--duration`` s o
   its ``u*`` (thrust as the float32 ``F / 13 N``, yaw rate); latency = wire time - the output's
   arrival at the probe (its publish time plus one DDS hop, ~0.5 ms). Outputs the supervisor did
   not forward (stale, clamped, superseded) are counted as unmatched. ``/setpoint/active`` -> wire
-  is reported the same way. The supervisor's timer fires on the same ``/clock`` as the VPC's, so
-  whether it forwards this period's VPC output (a few ms) or the previous one's (one control
-  period more) depends on which callback runs first.
+  is reported the same way. The supervisor's timer fires on the same ``/clock`` as the VPC's and,
+  while avoiding, waits for this period's VPC output (up to ``vpc_output_wait_s``), so it normally
+  forwards it within a few ms; one whose wait expired goes out with the previous one's (one control
+  period more).
 * **CPU per node**: ``(utime + stime)`` from ``/proc/<pid>/stat`` over the running phase, in % of
   one core (psutil is not available); also the benchmark process itself (monitor + tap).
 

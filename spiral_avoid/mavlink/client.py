@@ -246,9 +246,10 @@ class OffboardClient:
         return self._acks.get(int(command))
 
     def time_boot_ms(self, now: float | None = None) -> int:
+        """Milliseconds since the client started, rounded (as the SITL server does), mod 2^32."""
         if now is None:
             now = self._clock()
-        return int(max(0.0, now - self._boot_t) * 1000.0) & 0xFFFFFFFF
+        return round(max(0.0, now - self._boot_t) * 1000.0) & 0xFFFFFFFF
 
     # --- receiving -----------------------------------------------------------------------------
     def wait(self, timeout_s: float) -> bool:

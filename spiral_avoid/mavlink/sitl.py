@@ -192,7 +192,8 @@ class SitlMavlinkServer:
         return self._offboard.peer
 
     def time_boot_ms(self, now: float) -> int:
-        return int(max(0.0, now - self._boot_t) * 1000.0) & 0xFFFFFFFF
+        """Milliseconds since boot, rounded (not truncated: 0.35 s is 349.99... ms in floating point), mod 2^32."""
+        return round(max(0.0, now - self._boot_t) * 1000.0) & 0xFFFFFFFF
 
     # --- the loop ------------------------------------------------------------------------------
     def poll(self, now: float | None = None) -> None:

@@ -124,7 +124,16 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
             raise
         executor = MultiThreadedExecutor(num_threads=2) if multithreaded else SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            raise
+        except Exception:
+            # A SIGINT/SIGTERM shuts the context down while the executor may be taking a message; under
+            # load rclpy then raises from take_message (e.g. a pybind11 RuntimeError) instead of
+            # ExternalShutdownException. Once shutdown was requested that is the requested stop, not a crash.
+            if rclpy.utilities.ok():
+                raise
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -108,9 +108,6 @@ from spiral_avoid.sim.plant import PlantConfig, QuadrotorPlant
 
 NODE_NAME = "quadrotor_sim"
 COLLISION_RADIUS_M = 0.25
-_TIME_BIAS_S = 1e-6
-"""Added to the MAVLink server's notion of now: ``time_boot_ms`` truncates, and e.g. 0.35 s * 1000
-is 349.999... in floating point; 1 us keeps every control instant on its exact millisecond."""
 _HOLD_REPUBLISH_S = 0.05
 """Wall period of re-publishing a held ``/clock`` (waiting and finished phases)."""
 
@@ -376,7 +373,8 @@ class QuadrotorSimNode(Node):
         return self.k_enc * self._period_ns * 1e-9
 
     def _server_now(self) -> float:
-        return self.sim_time_s + _TIME_BIAS_S
+        """The MAVLink server's clock: sim time (its ``time_boot_ms`` rounds, so each instant is its exact ms)."""
+        return self.sim_time_s
 
     # --- inputs ------------------------------------------------------------------------------------
 

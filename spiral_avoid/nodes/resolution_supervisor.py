@@ -7,8 +7,18 @@ Subscribes ``/avoidance/reference`` (latched ``JointState``; its stamp is the ti
 NED, ``twist.linear.z`` = z_dot down positive, for regular control). A timer of period
 ``control_period_s`` on the node clock steps :class:`~spiral_avoid.core.supervisor.ResolutionSupervisor`
 at ``k = round(now / T_s)``: with the latest VPC output when it is fresh (stamp within
-``vpc_output_max_age_s`` of now) and not marked ``"fallback"``, otherwise without it, in which case
-the core falls back to regular control for that step (mode kept). Published each tick:
+``vpc_output_max_age_s`` of ``t_k``) and not marked ``"fallback"``, otherwise without it, in which
+case the core falls back to regular control for that step (mode kept).
+
+Lock step with the VPC: the VPC node ticks on the same ``/clock`` update and needs a solve, so its
+output for step ``k`` usually arrives after this node's timer of ``k`` fired. While avoiding, the
+step therefore waits for the VPC output stamped ``t_k`` (velocity and heading are taken at the
+tick) and runs the moment it arrives, so the setpoint of step ``k`` uses the VPC output of step
+``k``, as the in-process pipeline does, whatever order the two timers fire in. If none arrives
+within ``vpc_output_wait_s`` of wall time (default half a control period), or the next tick comes
+first, the step runs with the freshest output there is, normally the previous step's (counted as
+``vpc_output_waits_expired``); ``vpc_output_wait_s = 0`` never waits. Published for each step,
+stamped ``t_k``:
 
 - ``/setpoint/active`` (``sensor_msgs/JointState``): ``name`` ``["thrust", "yaw_rate"]``,
   ``position`` [F (N), Omega (rad/s)], ``header.frame_id`` = ``"vpc"`` when the VPC command is
@@ -27,9 +37,12 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import dataclass
 from typing import Any
 
 from geometry_msgs.msg import TwistStamped
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64, String
@@ -64,6 +77,16 @@ SOURCE_VPC = "vpc"
 SOURCE_REGULAR = "regular"
 
 
+@dataclass(frozen=True)
+class _Tick:
+    """A control step: k, its time t_k (s) and the measurements taken at its tick (z_dot m/s, heading rad)."""
+
+    k: int
+    t: float
+    z_dot: float
+    psi: float | None
+
+
 class ResolutionSupervisorNode(Node):
     """The resolution supervisor as a node; ``kwargs`` go to :class:`rclpy.node.Node`."""
 
@@ -88,6 +111,13 @@ class ResolutionSupervisorNode(Node):
                     ParamSpec("float", 0.0, 10.0, "s", "older velocity is not used by regular control"),
                     0.1,
                 ),
+                "vpc_output_wait_s": (
+                    ParamSpec(
+                        "float", 0.0, 1.0, "s",
+                        "wall time a step while avoiding waits for the VPC output of the same step (0 = never)",
+                    ),
+                    0.5 * self.period_s,
+                ),
                 "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
             },
         )
@@ -97,6 +127,7 @@ class ResolutionSupervisorNode(Node):
         self.vpc_output_max_age_s = float(local["vpc_output_max_age_s"])
         self.velocity_max_age_s = float(local["velocity_max_age_s"])
         self.attitude_max_age_s = float(local["attitude_max_age_s"])
+        self.vpc_output_wait_s = float(local["vpc_output_wait_s"])
         self.yaw_rate_cmd_max = float(local["yaw_rate_cmd_max_radps"])
         self.cfg = SupervisorConfig.from_params(self.params, self.vpc_params)
         self.supervisor = ResolutionSupervisor(self.cfg, dt=self.period_s)
@@ -108,6 +139,8 @@ class ResolutionSupervisorNode(Node):
         self.last_output: SupervisorOutput | None = None
         self.last_source = ""
         self._published_mode: Mode | None = None
+        self._pending: _Tick | None = None
+        """The step waiting for its VPC output (lock step), if any."""
 
         self.health = NodeHealth(
             self,
@@ -130,6 +163,11 @@ class ResolutionSupervisorNode(Node):
         self.create_subscription(Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE))
         self._publish_mode(self.supervisor.mode)
         self.timer = self.create_timer(self.period_s, self.on_tick)
+        # Re-armed by each waiting step and cancelled when it fires (wall clock): how long a step waits.
+        self.wait_timer = self.create_timer(
+            max(self.vpc_output_wait_s, 1e-3), self.on_wait_expired, clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
+        self.wait_timer.cancel()
 
     # --- inputs ----------------------------------------------------------------------------------
 
@@ -151,13 +189,16 @@ class ResolutionSupervisorNode(Node):
         logger(self).info(f"first detection: k_d={self.k_d} (t={ref.t:.3f} s), psi_kd={ref.psi_kd:.4f} rad")
 
     def on_vpc_output(self, msg: JointState) -> None:
-        """Store the latest VPC output."""
+        """Store the latest VPC output; run the step waiting for it, if this is its output."""
         try:
             self.vpc_output = parse_vpc_output(msg)
         except InvalidInputError as exc:
             self.health.reject("vpc_output", str(exc))
             return
         self.health.seen("vpc_output", self.vpc_output.t)
+        pending = self._pending
+        if pending is not None and round(self.vpc_output.t / self.period_s) == pending.k:
+            self._run_pending()
 
     def on_attitude(self, msg: Imu) -> None:
         """Store the latest attitude (heading for regular control's heading hold)."""
@@ -186,9 +227,29 @@ class ResolutionSupervisorNode(Node):
         except Exception as exc:  # the supervisor must survive anything
             self.health.drop("internal_error", f"supervisor tick failed: {type(exc).__name__}: {exc}")
 
+    def on_wait_expired(self) -> None:
+        """No VPC output for the waiting step in time: run it with what there is."""
+        self.wait_timer.cancel()
+        if self._pending is not None:
+            self.health.count("vpc_output_waits_expired")
+            self._run_pending()
+
+    def _run_pending(self) -> None:
+        pending, self._pending = self._pending, None
+        self.wait_timer.cancel()
+        if pending is None:
+            return
+        try:
+            self._step(pending)
+        except Exception as exc:  # the supervisor must survive anything
+            self.health.drop("internal_error", f"supervisor step failed: {type(exc).__name__}: {exc}")
+
     def _tick(self) -> None:
         now = now_s(self)
         k = round(now / self.period_s)
+        if self._pending is not None:  # the previous step is still waiting: it cannot wait any longer
+            self.health.count("vpc_output_waits_expired")
+            self._run_pending()
         sup = self.supervisor
         if sup.k_d is None and self.k_d is not None and self.reference is not None and k >= self.k_d:
             sup.detect(self.k_d, self.reference.psi_kd)  # eq. (34): regular control for k < k_d
@@ -204,6 +265,19 @@ class ResolutionSupervisorNode(Node):
             psi = wrap(att.yaw)
         else:
             self.health.drop("stale_attitude", f"attitude stale or missing at t={now:.3f} s: no heading hold")
+        tick = _Tick(k, k * self.period_s, z_dot, psi)
+        out = self.vpc_output
+        has_own_output = out is not None and round(out.t / self.period_s) == k
+        if sup.mode is Mode.AVOIDING and self.vpc_output_wait_s > 0.0 and not has_own_output:
+            self._pending = tick
+            self.wait_timer.reset()
+            return
+        self._step(tick)
+
+    def _step(self, tick: _Tick) -> None:
+        """Step the supervisor for ``tick`` with the freshest VPC output; publish the setpoint of ``t_k``."""
+        sup = self.supervisor
+        k, now, z_dot, psi = tick.k, tick.t, tick.z_dot, tick.psi
         out = self.vpc_output
         use_vpc = (
             sup.mode is Mode.AVOIDING
