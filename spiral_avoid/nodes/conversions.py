@@ -15,9 +15,9 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -36,6 +36,8 @@ from spiral_avoid.core.params import ParamSpec, ParamValue, validate_value
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, descriptor, stamp_to_s
+
+_T = TypeVar("_T")
 
 MIN_QUATERNION_NORM = 1e-6
 
@@ -412,6 +414,16 @@ class NodeHealth:
         """Set free-form key-values reported after the counters."""
         with self._lock:
             self._info.update(values)
+
+    def accept(self, name: str, parse: Callable[[Any], _T], msg: Any, stamp_of: Callable[[_T], float]) -> _T | None:
+        """Parse ``msg`` of input ``name``: count and log a rejection (None) or mark the input seen."""
+        try:
+            value = parse(msg)
+        except InvalidInputError as exc:
+            self.reject(name, str(exc))
+            return None
+        self.seen(name, stamp_of(value))
+        return value
 
     def seen(self, name: str, stamp_s: float) -> None:
         """Record that input ``name`` delivered a usable message stamped ``stamp_s`` (s)."""

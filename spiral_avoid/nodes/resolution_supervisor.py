@@ -190,33 +190,25 @@ class ResolutionSupervisorNode(Node):
 
     def on_vpc_output(self, msg: JointState) -> None:
         """Store the latest VPC output; run the step waiting for it, if this is its output."""
-        try:
-            self.vpc_output = parse_vpc_output(msg)
-        except InvalidInputError as exc:
-            self.health.reject("vpc_output", str(exc))
+        out = self.health.accept("vpc_output", parse_vpc_output, msg, lambda v: v.t)
+        if out is None:
             return
-        self.health.seen("vpc_output", self.vpc_output.t)
+        self.vpc_output = out
         pending = self._pending
         if pending is not None and round(self.vpc_output.t / self.period_s) == pending.k:
             self._run_pending()
 
     def on_attitude(self, msg: Imu) -> None:
         """Store the latest attitude (heading for regular control's heading hold)."""
-        try:
-            self.attitude = parse_attitude(msg)
-        except InvalidInputError as exc:
-            self.health.reject("attitude", str(exc))
-            return
-        self.health.seen("attitude", self.attitude.t)
+        a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
+        if a is not None:
+            self.attitude = a
 
     def on_velocity(self, msg: TwistStamped) -> None:
         """Store the latest vertical speed."""
-        try:
-            self.velocity = parse_velocity(msg)
-        except InvalidInputError as exc:
-            self.health.reject("velocity", str(exc))
-            return
-        self.health.seen("velocity", self.velocity[0])
+        v = self.health.accept("velocity", parse_velocity, msg, lambda v: v[0])
+        if v is not None:
+            self.velocity = v
 
     # --- supervision -----------------------------------------------------------------------------
 

@@ -176,30 +176,21 @@ class VPCControllerNode(Node):
 
     def on_features(self, msg: JointState) -> None:
         """Store the latest features."""
-        try:
-            self.features = parse_features(msg)
-        except InvalidInputError as exc:
-            self.health.reject("features", str(exc))
-            return
-        self.health.seen("features", self.features.t)
+        f = self.health.accept("features", parse_features, msg, lambda v: v.t)
+        if f is not None:
+            self.features = f
 
     def on_attitude(self, msg: Imu) -> None:
         """Store the latest attitude (heading and yaw rate)."""
-        try:
-            self.attitude = parse_attitude(msg)
-        except InvalidInputError as exc:
-            self.health.reject("attitude", str(exc))
-            return
-        self.health.seen("attitude", self.attitude.t)
+        a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
+        if a is not None:
+            self.attitude = a
 
     def on_velocity(self, msg: TwistStamped) -> None:
         """Store the latest vertical speed."""
-        try:
-            self.velocity = parse_velocity(msg)
-        except InvalidInputError as exc:
-            self.health.reject("velocity", str(exc))
-            return
-        self.health.seen("velocity", self.velocity[0])
+        v = self.health.accept("velocity", parse_velocity, msg, lambda v: v[0])
+        if v is not None:
+            self.velocity = v
 
     # --- control ---------------------------------------------------------------------------------
 
