@@ -111,14 +111,10 @@ class FeatureIngestNode(Node):
 
     def on_attitude(self, msg: Imu) -> None:
         """Store a checked attitude sample."""
-        try:
-            a = parse_attitude(msg)
-        except InvalidInputError as exc:
-            self.health.reject("attitude", str(exc))
-            return
-        self.attitudes.add(a)
-        self.health.count("attitudes_received")
-        self.health.seen("attitude", a.t)
+        a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
+        if a is not None:
+            self.attitudes.add(a)
+            self.health.count("attitudes_received")
 
     def on_bearing(self, msg: Vector3Stamped) -> None:
         """De-rotate one bearing, update the rate filter, publish the features."""
