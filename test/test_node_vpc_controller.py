@@ -8,7 +8,16 @@ from collections.abc import Iterator
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from node_harness import Harness, counter, run_to_exit, sim_time_overrides, stamp_s, start_and_interrupt
+from node_harness import (
+    Harness,
+    counter,
+    node_status,
+    run_to_exit,
+    sim_time_overrides,
+    stamp_s,
+    start_and_interrupt,
+    status_value,
+)
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
@@ -105,6 +114,12 @@ def test_publishes_at_40_hz_of_sim_time_with_bounded_outputs(rig: Rig) -> None:
     assert len(rig.solve_times) == len(rig.outputs)
     # wall time of the solve, s (its size depends on the machine's load, so only its sanity is checked)
     assert all(0.0 < st.data < 10.0 for st in rig.solve_times)
+    # the node times its own loop: every tick of the 2.3 s counted, none skipped (reported on /diagnostics;
+    # the wall intervals here are the harness's, so their jitter is not asserted)
+    rig.h.spin_for(0.15)
+    status = node_status(rig.diags, "vpc_controller")
+    assert int(status_value(status, "loop_intervals", "0")) >= 86
+    assert status_value(status, "loop_ticks_missed") == "0"
 
 
 def test_silent_without_reference_and_with_stale_features(rig: Rig) -> None:

@@ -36,6 +36,7 @@ from spiral_avoid.core.params import ParamSpec, ParamValue, validate_value
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, descriptor, stamp_to_s
+from spiral_avoid.nodes.loop_timing import LoopTiming
 
 _T = TypeVar("_T")
 
@@ -399,10 +400,17 @@ class NodeHealth:
         self._last_log: dict[str, float] = {}
         self._reported: dict[str, int] = {}
         self._lock = threading.RLock()  # callbacks of several groups may update it concurrently
+        self.loop: LoopTiming | None = None
+        """The node's control-rate loop timing, reported as ``loop_*`` values (see :meth:`time_loop`)."""
         self._pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS.name, topics.qos_for(topics.DIAGNOSTICS))
         self._timer = node.create_timer(
             period_s, self.publish, callback_group=callback_group, clock=Clock(clock_type=ClockType.STEADY_TIME)
         )
+
+    def time_loop(self, period_s: float) -> LoopTiming:
+        """Start reporting the jitter of the node's control-rate loop; the node calls ``.tick`` on the result."""
+        self.loop = LoopTiming(period_s)
+        return self.loop
 
     def count(self, key: str, n: int = 1) -> int:
         """Add ``n`` to counter ``key``; returns the new value."""
@@ -487,6 +495,8 @@ class NodeHealth:
             problems.append("new " + ", ".join(f"{k}={self.counters[k]}" for k in grown))
         values.extend(KeyValue(key=k, value=str(v)) for k, v in sorted(self.counters.items()))
         values.extend(KeyValue(key=k, value=v) for k, v in self._info.items())
+        if self.loop is not None:
+            values.extend(KeyValue(key=k, value=v) for k, v in self.loop.summary().items())
         st = DiagnosticStatus()
         st.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
         st.name = self.node.get_name()

@@ -228,6 +228,8 @@ class MavlinkBridgeNode(Node):
         self.pose_pub = self.create_publisher(PoseStamped, topics.POSE.name, topics.qos_for(topics.POSE))
         self.create_subscription(JointState, topics.SETPOINT.name, self.on_setpoint, topics.qos_for(topics.SETPOINT))
         self.timer = self.create_timer(self.period_s, self.on_tick)
+        self.loop_timing = self.health.time_loop(self.period_s)
+        """Jitter of SET_ATTITUDE_TARGET as sent (the setpoint's instant, wall time of the send)."""
         self.status_timer = self.create_timer(0.25, self._refresh_status, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.health.info(listen_port=str(self.client.port))
         self._refresh_status()
@@ -386,6 +388,7 @@ class MavlinkBridgeNode(Node):
             result = self.client.send_setpoint(thrust, yaw_rate, stamp, now)
         if result is SendResult.SENT:
             self.last_sent_t = now
+            self.loop_timing.tick(stamp, time.monotonic())
             self.health.count("setpoints_forwarded" if self.forwarding else "setpoints_own_stream")
         else:
             self.health.count(f"send_{result.value.lower()}")

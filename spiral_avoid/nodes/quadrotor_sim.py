@@ -11,7 +11,10 @@ Sim time
     by ``control_period_s`` per step, ``real_time_factor`` times faster than wall time (> 1 runs
     faster). Each step: the plant is stepped with the command in force, then the data of the new
     instant ``t_k`` goes out (MAVLink telemetry, camera frame, ground truth), and ``/clock = t_k``
-    follows ``clock_delay_fraction`` of a wall step later. Data first, clock second: when the
+    follows ``clock_delay_fraction`` of a wall step after the step's scheduled wall time (not
+    after its work, so the time publishing took does not move the clock), and at least half that
+    after the data went out (a step that started late holds its clock; counted as
+    ``clock_held_for_data``). Data first, clock second: when the
     other nodes' sim-time timers fire at ``t_k`` the telemetry and the frame of ``t_k`` have
     already reached them, as in the in-process loop (a frame is fused before the control step of
     its instant, and the command computed from the state at ``t_k`` flies over ``[t_k, t_k+1]``
@@ -167,7 +170,7 @@ LOCAL_PARAMS: dict[str, tuple[ParamSpec, Any]] = {
         0.5,
     ),
     "clock_delay_fraction": (
-        ParamSpec("float", 0.0, 0.9, "", "fraction of a wall step between an instant's data and its /clock"),
+        ParamSpec("float", 0.0, 0.9, "", "fraction of a wall step from an instant's scheduled start to its /clock"),
         0.4,
     ),
     "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
@@ -336,6 +339,8 @@ class QuadrotorSimNode(Node):
             DiagnosticArray, topics.DIAGNOSTICS.name, self._on_diagnostics, topics.qos_for(topics.DIAGNOSTICS)
         )
         self.health = NodeHealth(self, {}, period_s=float(local["diagnostics_period_s"]))
+        self.loop_timing = self.health.time_loop(self.period_s)
+        """Jitter of the paced ``/clock`` (wall time of each publish), the beat of every sim-time timer."""
         self.encounter_pub.publish(String(data=enc.to_json()))
         self.health.info(
             encounter_kind=enc.kind,
@@ -407,10 +412,13 @@ class QuadrotorSimNode(Node):
         readable, _, _ = select.select(self.server.sockets, [], [], timeout_s)
         return bool(readable)
 
-    def _publish_clock(self) -> None:
+    def _publish_clock(self, *, timed: bool = False) -> None:
+        """Publish ``/clock`` = now; ``timed``: a paced step's clock, whose wall time the loop timing records."""
         msg = Clock()
         msg.clock = time_msg(self.sim_time_s)
         self.clock_pub.publish(msg)
+        if timed:
+            self.loop_timing.tick(self.sim_time_s, time.monotonic())
 
     def _hold(self, keep_holding: Callable[[], bool]) -> None:
         """Hold sim time: service the MAVLink link and re-publish /clock until ``keep_holding()`` is False."""
@@ -465,7 +473,7 @@ class QuadrotorSimNode(Node):
             while True:
                 now_w = time.monotonic()
                 if clock_due is not None and now_w >= clock_due:
-                    self._publish_clock()
+                    self._publish_clock(timed=True)
                     clock_due = None
                 left = next_step - now_w
                 if left <= 0.0:
@@ -474,7 +482,7 @@ class QuadrotorSimNode(Node):
                 if self._wait_sockets(wait):
                     self.server.poll(self._server_now())
             if clock_due is not None:
-                self._publish_clock()
+                self._publish_clock(timed=True)
                 clock_due = None
             self.server.poll(self._server_now())  # the last setpoints before the step
             self.max_lateness_s = max(self.max_lateness_s, time.monotonic() - next_step)
@@ -482,10 +490,11 @@ class QuadrotorSimNode(Node):
                 self.vehicle.step(self.period_s)
                 self.k_enc += 1
             self.k += 1
+            step_at = next_step
             next_step += wall_step
             if time.monotonic() > next_step:  # already late for the next step: re-phase, do not burst
                 self.overruns += 1
-                next_step = time.monotonic()
+                next_step = step_at = time.monotonic()
             # The new instant: telemetry first (the server's streams), then the sim's own topics.
             self.server.poll(self._server_now())
             if self.phase is Phase.PREROLL and self._ready_to_start(timeout):
@@ -494,7 +503,14 @@ class QuadrotorSimNode(Node):
                 self._publish_instant()
                 if self.steps and self.k_enc >= self.steps:
                     self._finish()
-            clock_due = time.monotonic() + clock_delay
+            # On the wall schedule, not after this step's work: how long the publishing took must not
+            # move the instant every sim-time timer of the graph fires at. But never less than half
+            # the delay after the data (a late step), so the data of t_k still arrives first.
+            clock_due = step_at + clock_delay
+            earliest = time.monotonic() + 0.5 * clock_delay
+            if earliest > clock_due:
+                clock_due = earliest
+                self.health.count("clock_held_for_data")
             if self.k % max(1, round(0.25 / self.period_s)) == 0:
                 self._update_health()
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -163,6 +164,7 @@ class ResolutionSupervisorNode(Node):
         self.create_subscription(Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE))
         self._publish_mode(self.supervisor.mode)
         self.timer = self.create_timer(self.period_s, self.on_tick)
+        self.loop_timing = self.health.time_loop(self.period_s)
         # Re-armed by each waiting step and cancelled when it fires (wall clock): how long a step waits.
         self.wait_timer = self.create_timer(
             max(self.vpc_output_wait_s, 1e-3), self.on_wait_expired, clock=Clock(clock_type=ClockType.STEADY_TIME)
@@ -298,6 +300,7 @@ class ResolutionSupervisorNode(Node):
             self.health.info(last_note=res.note)
         sp = joint_state(now, topics.SETPOINT_NAMES, (res.thrust_n, res.yaw_rate_cmd_radps), frame_id=source)
         self.setpoint_pub.publish(sp)
+        self.loop_timing.tick(now, time.monotonic())
         self.health.count(f"setpoints_{source}")
         if math.isfinite(res.j_psi):
             self.j_psi_pub.publish(Float64(data=float(res.j_psi)))

@@ -10,12 +10,13 @@ so under a multi-threaded executor input callbacks never wait for a solve.
 
 Executor: ``main`` spins a *single-threaded* executor unless ``--multithreaded`` is given. Measured
 in the full graph on the 2-core development VM (same encounter, 25 s): rclpy's
-MultiThreadedExecutor lost 28-48 % of the 40 Hz ticks (GIL hand-offs between its threads take up to
-the 5 ms switch interval, and a sim-time timer that falls a period behind skips it), so the
-supervisor flew regular control on 25-40 % of the avoidance steps, at 3-6x the CPU; the
-single-threaded executor lost none (median solve 0.4 ms, so nothing waits long for it).
-``--multithreaded`` also shortens the interpreter's switch interval to 0.2 ms, which recovers the
-ticks at about twice the single-threaded CPU.
+MultiThreadedExecutor lost 28-48 % of the 40 Hz ticks with CPython's default 5 ms switch interval
+(GIL hand-offs between its threads took up to that long, and a sim-time timer that falls a period
+behind skips it), so the supervisor flew regular control on 25-40 % of the avoidance steps, at
+3-6x the CPU; the single-threaded executor lost none (median solve 0.4 ms, so nothing waits long
+for it). Every node now runs with a 0.5 ms switch interval (:func:`~.common.run_node`);
+``--multithreaded`` shortens it further to 0.2 ms, which recovered the ticks at about twice the
+single-threaded CPU.
 
 Each tick, once a reference exists and the features (within ``features_max_age_s`` of now), the
 attitude and the velocity (within ``state_max_age_s``) are fresh, the features are predicted to
@@ -40,6 +41,7 @@ from __future__ import annotations
 import math
 import statistics
 import sys
+import time
 from collections import deque
 from typing import Any
 
@@ -154,6 +156,7 @@ class VPCControllerNode(Node):
             TwistStamped, topics.VELOCITY.name, self.on_velocity, topics.qos_for(topics.VELOCITY), callback_group=g
         )
         self.timer = self.create_timer(self.period_s, self.on_tick, callback_group=self.control_group)
+        self.loop_timing = self.health.time_loop(self.period_s)
 
     # --- inputs ----------------------------------------------------------------------------------
 
@@ -197,6 +200,7 @@ class VPCControllerNode(Node):
     def on_tick(self) -> None:
         """One control period."""
         try:
+            self.loop_timing.tick(now_s(self), time.monotonic())
             self._tick()
         except Exception as exc:  # the control loop must survive anything
             self.health.drop("internal_error", f"control tick failed: {type(exc).__name__}: {exc}")
