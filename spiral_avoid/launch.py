@@ -80,6 +80,7 @@ import numpy as np
 import yaml
 
 from spiral_avoid.core.params import load_params, params_dir
+from spiral_avoid.nodes.realtime import GRAPH_PRIORITIES
 from spiral_avoid.sim.closed_loop import FlightLog
 from spiral_avoid.sim.encounters import KINDS, Encounter, EncounterConfig, generate_encounter
 
@@ -229,6 +230,8 @@ class GraphConfig:
     """Record every topic into this rosbag2 bag directory (must not exist yet); None = no recording."""
     plot_path: Path | None = None
     """Draw the flight into this PNG at the end; None = no plot."""
+    realtime: bool = False
+    """Run the nodes under SCHED_FIFO at :data:`~spiral_avoid.nodes.realtime.GRAPH_PRIORITIES` (when permitted)."""
 
     @property
     def fly_s(self) -> float:
@@ -287,6 +290,9 @@ class Graph:
             "mavlink_bridge": {"ros__parameters": {"listen_port": self.offboard_port}},
             "avoidance_decision": {"ros__parameters": {"overtaking": bool(overtaking)}},
         }
+        if cfg.realtime:
+            for node, priority in GRAPH_PRIORITIES.items():
+                out.setdefault(node, {"ros__parameters": {}})["ros__parameters"]["realtime_priority"] = priority
         for node, values in cfg.node_overrides.items():
             out.setdefault(node, {"ros__parameters": {}})["ros__parameters"].update(values)
         return out
@@ -1039,6 +1045,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--timeout", type=float, default=None, help="overall wall-time limit, s")
     ap.add_argument("--gcs-port", type=int, default=0, help="also stream to a ground station on this UDP port")
     ap.add_argument("--quiet", action="store_true", help="no live status line (the start-up lines still go to stderr)")
+    ap.add_argument(
+        "--realtime",
+        action="store_true",
+        help="run the nodes under SCHED_FIFO (needs CAP_SYS_NICE or an rtprio limit; refused = normal scheduling, "
+        "with a warning); lowers the 40 Hz period's jitter on a loaded machine",
+    )
     return ap
 
 
@@ -1075,6 +1087,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         gcs_port=int(args.gcs_port),
         record_dir=args.record,
         plot_path=args.plot,
+        realtime=bool(args.realtime),
     )
     code, rec = run_graph(cfg, quiet=args.quiet, timeout_s=args.timeout)
     print_outcome(rec, sys.stdout)

@@ -9,9 +9,11 @@ node with one clear line (exit status 2) instead of a traceback.
 
 from __future__ import annotations
 
+import gc
 import math
 import sys
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -25,6 +27,8 @@ from rclpy.utilities import try_shutdown
 
 from spiral_avoid.core.errors import ParameterError, SpiralAvoidError
 from spiral_avoid.core.params import COMMON, SCHEMA, ParamSpec, load_params, validate_value
+from spiral_avoid.nodes import realtime
+from spiral_avoid.nodes.realtime import RealtimeResult
 
 _TYPES = {
     "float": Parameter.Type.DOUBLE,
@@ -105,16 +109,71 @@ def all_finite(*values: float) -> bool:
     return all(isinstance(v, float | int) and math.isfinite(v) for v in values)
 
 
+TIMING_TRACE_PARAM = "timing_trace_dir"
+TIMING_TRACE_SPEC = ParamSpec("str", doc="write the control loop's instants as <dir>/<node>.csv ('' = off)")
+
+
+def _declare_runtime_param(node: Node, key: str, default: Any, spec: ParamSpec) -> Any:
+    try:
+        param = node.declare_parameter(key, default, descriptor(key, spec))
+        return validate_value(node.get_name(), key, param.value, spec)
+    except (ParameterException, ParameterError) as exc:
+        raise NodeConfigError(f"{node.get_name()}: parameter '{key}': {exc}") from exc
+
+
+def schedule_node(node: Node) -> RealtimeResult:
+    """Declare the run-time parameters every node has and apply them to the process.
+
+    ``realtime_priority`` (see :mod:`.realtime`): a refusal is logged as a warning and reported on
+    ``/diagnostics`` (``scheduling``). ``timing_trace_dir``: the node's loop timing (if it times one)
+    also writes its trace there. A value out of range raises :class:`NodeConfigError`.
+    """
+    priority = int(_declare_runtime_param(node, realtime.PARAM, 0, realtime.SPEC))
+    trace_dir = str(_declare_runtime_param(node, TIMING_TRACE_PARAM, "", TIMING_TRACE_SPEC))
+    health = getattr(node, "health", None)
+    loop = getattr(health, "loop", None)
+    if trace_dir and loop is not None:
+        path = Path(trace_dir) / f"{node.get_name()}.csv"
+        try:
+            loop.trace_to(path)
+        except OSError as exc:
+            raise NodeConfigError(
+                f"{node.get_name()}: parameter '{TIMING_TRACE_PARAM}': cannot write {path}: {exc.strerror or exc}"
+            ) from exc
+    result = realtime.apply_realtime_priority(priority)
+    log = node.get_logger()
+    if result.ok:
+        if priority:
+            log.info(f"scheduling: {result.describe()}")
+    else:
+        log.warning(f"scheduling: {result.describe()}")
+    if health is not None and hasattr(health, "info"):
+        health.info(scheduling=result.describe())
+    return result
+
+
+NODE_SWITCH_INTERVAL_S = 5e-4
+"""Interpreter switch interval of every node process (s; CPython's default is 5 ms).
+
+A node's second thread (the simulator's wall-clock loop, the bridge's MAVLink receiver, rclpy's
+own) that wakes while the executor thread runs Python waits for the GIL up to this long, which
+goes straight into the 40 Hz period's jitter.
+"""
+
+
 def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: list[str] | None = None) -> int:
     """Jazzy-style ``main``: init, spin, clean shutdown on Ctrl-C or external shutdown.
 
     Returns 0 on a clean stop and 2 when the node refused its parameters.
     """
+    if sys.getswitchinterval() > NODE_SWITCH_INTERVAL_S:
+        sys.setswitchinterval(NODE_SWITCH_INTERVAL_S)
     rclpy.init(args=argv if argv is not None else sys.argv)
     node: Node | None = None
     try:
         try:
             node = factory()
+            schedule_node(node)
         except (NodeConfigError, SpiralAvoidError) as exc:
             print(f"[ERROR] {exc}", file=sys.stderr)
             return 2
@@ -122,6 +181,10 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
             if not rclpy.utilities.ok():  # interrupted while the node was being built
                 return 0
             raise
+        # Everything built so far lives as long as the node: out of the collector's way, so that a
+        # full collection in flight walks only what the callbacks allocate (tens of ms otherwise).
+        gc.collect()
+        gc.freeze()
         executor = MultiThreadedExecutor(num_threads=2) if multithreaded else SingleThreadedExecutor()
         executor.add_node(node)
         try:
@@ -138,6 +201,9 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
         pass
     finally:
         if node is not None:
-            node.destroy_node()
+            loop = getattr(getattr(node, "health", None), "loop", None)
+            node.destroy_node()  # stops the node's own threads first (the sim's loop ticks until then)
+            if loop is not None:
+                loop.close()
         try_shutdown()
     return 0
