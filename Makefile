@@ -5,13 +5,14 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cksum requirements.txt | cut -d' ' -f1)
 OUT    ?= out
 
-.PHONY: help venv demo demo-inprocess test lint typecheck unit bench clean build
+.PHONY: help venv demo demo-inprocess test lint typecheck unit bench bench-graph clean build
 
 help:
 	@echo "make demo   - one collision encounter through the whole node graph (writes $(OUT)/demo: bag, PNG, logs)"
 	@echo "make demo-inprocess - the in-process head-on demo (writes $(OUT)/demo-inprocess)"
 	@echo "make test   - ruff, mypy and the whole pytest suite"
 	@echo "make bench  - VPC solve-time benchmark (quick mode)"
+	@echo "make bench-graph - 40 Hz loop of the whole graph, normal vs SCHED_FIFO scheduling (quick: 2 x 20 s)"
 
 $(STAMP): requirements.txt
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "spiral_avoid needs CPython 3.11 (the ros-jazzy-* wheels are cp311); set PYTHON=python3.11")'
@@ -48,6 +49,9 @@ test: lint typecheck unit
 
 bench: $(STAMP)
 	$(PY) -m spiral_avoid.bench.vpc --quick
+
+bench-graph: $(STAMP)
+	$(PY) -m spiral_avoid.bench.graph --quick
 
 build: $(STAMP)
 	. $(VENV)/bin/activate && colcon build --base-paths . --build-base build --install-base install

@@ -1,41 +1,45 @@
 """Graph benchmark: the 40 Hz loop of the full six-process graph at real time (rate 1).
 
-``python -m spiral_avoid.bench.graph [--quick] [--duration S] [--rate R] [--seed N] [--json]``
+``python -m spiral_avoid.bench.graph [--quick] [--duration S] [--scheduling both|normal|realtime]
+[--seed N] [--json]``
 
 Brings the graph up with :mod:`spiral_avoid.launch` and flies ``--duration`` s of sim time (default
-300 s, ``--quick`` 20 s) of a collision encounter whose stopping criterion does not fire in-process
-(seed 5), so the VPC runs for most of the run. Measured over the running phase only:
+300 s, ``--quick`` 20 s) of a collision encounter whose stopping criterion does not fire (seed 5),
+so the VPC runs for the whole run. By default it does so twice in one invocation: with the kernel's
+normal scheduling (the baseline) and with the launcher's ``--realtime`` (every node ``SCHED_FIFO``,
+:mod:`spiral_avoid.nodes.realtime`), and prints both. Measured over the running phase only:
 
-* **Control-period jitter**: ``|actual interval - T_s|`` between consecutive 40 Hz outputs (stamps one
-  control period apart), from their arrival (wall clock) at a probe node in the benchmark process:
-  ``/vpc/output`` (VPC timer), ``/setpoint/active`` (supervisor timer); and ``/clock`` itself (the
-  simulator's pacing, which every sim-time timer inherits). p50 / p99 / max, ms.
-* **Tick delay after /clock**: arrival of a 40 Hz output minus the arrival of the ``/clock`` message
-  of the same instant at the same probe; this removes the sim's pacing and the probe's own stalls
-  from the jitter above and shows how late each node's timer runs.
-* **Missed ticks**: control instants in the sim-time span of a stream with no output stamped at them
-  (``/setpoint/active`` over the whole run, ``/vpc/output`` between its first and last stamp), and
-  the simulator's re-phased steps (``overruns``).
-* **VPC tick -> SET_ATTITUDE_TARGET on the wire**: a UDP tap sits on the offboard link (the sim
-  sends to the tap, the tap forwards to the bridge and back, so the bridge talks to the tap as if it
-  were the autopilot) and timestamps every SET_ATTITUDE_TARGET the bridge sends. Each
-  ``/vpc/output`` is matched to the first datagram after it, within 4 control periods, carrying
-  its ``u*`` (thrust as the float32 ``F / 13 N``, yaw rate); latency = wire time - the output's
-  arrival at the probe (its publish time plus one DDS hop, ~0.5 ms). Outputs the supervisor did
-  not forward (stale, clamped, superseded) are counted as unmatched. ``/setpoint/active`` -> wire
-  is reported the same way. The supervisor's timer fires on the same ``/clock`` as the VPC's and,
-  while avoiding, waits for this period's VPC output (up to ``vpc_output_wait_s``), so it normally
-  forwards it within a few ms; one whose wait expired goes out with the previous one's (one control
-  period more).
+* **Control-period jitter** ``|interval - T_s / rate|`` between consecutive control instants, from
+  the wall times the nodes themselves record (``timing_trace_dir``, :mod:`.loop_timing`):
+  ``quadrotor_sim`` publishing ``/clock`` (the beat every sim-time timer follows), the
+  ``vpc_controller`` timer callback (*the* 40 Hz control period), ``resolution_supervisor``
+  publishing ``/setpoint/active`` and ``mavlink_bridge`` sending SET_ATTITUDE_TARGET; and on the
+  wire itself: each SET_ATTITUDE_TARGET's kernel receive time (``SO_TIMESTAMPNS``) at a UDP tap on
+  the offboard link (the sim sends to the tap, the tap relays to the bridge and back), each matched
+  to the instant the bridge's trace says it sent (:func:`match_wire`). p50 / p99 / max, ms.
+* **Missed ticks**: control instants of the running phase a loop did not serve (for the wire: no
+  SET_ATTITUDE_TARGET of that instant), and the simulator's re-phased steps (``overruns``).
+* **VPC tick -> SET_ATTITUDE_TARGET on the wire**: for every instant whose ``/vpc/output`` (seen
+  by a probe node, for its content only) went out unchanged, the wire's kernel time minus the VPC
+  timer callback's wall time of the same instant. Instants whose VPC command is not on the wire
+  (the supervisor's wait expired, a fallback, regular control) are counted as ``not forwarded``.
+  Also ``/clock`` -> VPC tick (the DDS hop and wake-up that starts each period).
+* **Machine stalls**: a thread of the benchmark that only sleeps 2 ms in a loop, under
+  ``SCHED_FIFO`` above every node (when permitted), records each wake-up more than 10 ms late:
+  those are the machine's (hypervisor, kernel), not the graph's. Missed ticks within 150 ms after
+  one are counted separately.
 * **CPU per node**: ``(utime + stime)`` from ``/proc/<pid>/stat`` over the running phase, in % of
-  one core (psutil is not available); also the benchmark process itself (monitor + tap).
+  one core; also the benchmark process itself (probe + tap + the launcher's monitor).
 
-Prints a table; ``--json`` adds one JSON object as the last line. Exit status: that of the launch.
+Prints a table per scheduling mode; ``--json`` adds one JSON object as the last line. Exit status:
+0, or that of the first launch that failed.
 """
 
 from __future__ import annotations
 
 import argparse
+import bisect
+import csv
 import itertools
 import json
 import math
@@ -43,7 +47,9 @@ import os
 import select
 import socket
 import statistics
+import struct
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -56,17 +62,57 @@ import numpy as np
 from spiral_avoid.core.params import load_params
 from spiral_avoid.launch import Graph, GraphConfig, Monitor, free_udp_port, run_graph
 from spiral_avoid.mavlink.codec import DatagramDecoder
+from spiral_avoid.nodes.realtime import GRAPH_PRIORITIES
 from spiral_avoid.sim.encounters import EncounterConfig, generate_encounter
 
 DEFAULT_DURATION_S = 300.0
 QUICK_DURATION_S = 20.0
 DEFAULT_SEED = 5
 FULL_SCALE_N = 13.0
-MATCH_WINDOW_PERIODS = 4
-"""A VPC output / setpoint not on the wire within this many control periods counts as unmatched."""
+LOOP_NODES = (
+    ("quadrotor_sim", "/clock published"),
+    ("vpc_controller", "VPC timer callback"),
+    ("resolution_supervisor", "/setpoint/active published"),
+    ("mavlink_bridge", "SET_ATTITUDE_TARGET sent"),
+)
+"""Nodes that time their own 40 Hz loop, and what each one times."""
+WIRE = "wire"
+"""Key of the SET_ATTITUDE_TARGET kernel receive times among the loops."""
 
 
 # --- the offboard-link tap --------------------------------------------------------------------------
+
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+"""Linux: the kernel stamps each received datagram (CLOCK_REALTIME, ns) in an ancillary message."""
+_TIMESPEC = struct.Struct("@ll")
+
+
+def realtime_to_monotonic_offset(samples: int = 20) -> float:
+    """``CLOCK_REALTIME - CLOCK_MONOTONIC`` (s) from the tightest of ``samples`` bracketed reads."""
+    best = (math.inf, 0.0)
+    for _ in range(samples):
+        a = time.monotonic()
+        r = time.time()
+        b = time.monotonic()
+        best = min(best, (b - a, r - 0.5 * (a + b)))
+    return best[1]
+
+
+def kernel_rx_time(ancdata: Sequence[tuple[int, int, bytes]], offset_s: float | None = None) -> float:
+    """A datagram's kernel receive time on the ``time.monotonic()`` clock (s); now if the kernel gave none.
+
+    The kernel's stamp (``CLOCK_REALTIME``) is taken when the datagram reaches the socket, so it does
+    not include the reading thread's own scheduling; ``offset_s`` is
+    :func:`realtime_to_monotonic_offset` (measured now when not given). Linux turns receive stamping
+    on asynchronously after the first ``SO_TIMESTAMPNS``; datagrams read before that are stamped at
+    the read (the tap enables it seconds before the graph sends anything).
+    """
+    for level, kind, payload in ancdata:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(payload)
+            off = realtime_to_monotonic_offset() if offset_s is None else offset_s
+            return float(sec) + 1e-9 * float(nsec) - off
+    return time.monotonic()
 
 
 class MavlinkTap:
@@ -74,16 +120,23 @@ class MavlinkTap:
 
     The sim sends to :attr:`port`; datagrams from the sim go to the bridge's ``bridge_port`` and
     datagrams from the bridge go back to wherever the sim sent from. Every SET_ATTITUDE_TARGET from
-    the bridge is recorded as ``(time.monotonic(), normalised thrust, yaw rate)``.
+    the bridge is recorded as ``(kernel receive time on the monotonic clock, normalised thrust, yaw
+    rate)``. The tap is a hop of the offboard link (telemetry to the bridge, setpoints back to the
+    sim; setpoints are stamped on arrival, before the tap relays them): with ``realtime_priority``
+    its thread runs under ``SCHED_FIFO`` like the nodes, when permitted.
     """
 
-    def __init__(self, bridge_port: int) -> None:
+    def __init__(self, bridge_port: int, *, realtime_priority: int = 0) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.bridge = ("127.0.0.1", int(bridge_port))
         self.sim: tuple[str, int] | None = None
         self.setpoints: list[tuple[float, float, float]] = []
         self.forwarded = 0
+        self.realtime_priority = int(realtime_priority)
+        self.scheduling = "normal scheduling"
+        self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        self._offset = realtime_to_monotonic_offset()
         self._decoder = DatagramDecoder()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mavlink-tap", daemon=True)
@@ -94,15 +147,21 @@ class MavlinkTap:
         return int(self.sock.getsockname()[1])
 
     def _run(self) -> None:
+        if self.realtime_priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+                self.scheduling = f"SCHED_FIFO priority {self.realtime_priority}"
+            except OSError as exc:
+                self.scheduling = f"normal scheduling (SCHED_FIFO refused: {exc})"
         while not self._stop.is_set():
             ready, _, _ = select.select([self.sock], [], [], 0.1)
             if not ready:
                 continue
             try:
-                data, addr = self.sock.recvfrom(65535)
+                data, ancdata, _flags, addr = self.sock.recvmsg(65535, socket.CMSG_SPACE(_TIMESPEC.size))
             except OSError:
                 continue
-            t = time.monotonic()
+            t = kernel_rx_time(ancdata, self._offset)
             src = (str(addr[0]), int(addr[1]))
             if src == self.bridge:
                 if self.sim is not None:
@@ -121,48 +180,82 @@ class MavlinkTap:
         self.sock.close()
 
 
+# --- a witness of machine stalls ------------------------------------------------------------------
+
+
+class StallWitness:
+    """A thread that sleeps ``tick_s`` in a loop and records every wake-up later than ``threshold_s``.
+
+    It does nothing else, so a late wake-up is the machine's (the hypervisor, the kernel), not the
+    graph's: under ``SCHED_FIFO`` above every node (``realtime_priority``) nothing of the graph can
+    delay it. Recorded as ``(monotonic time the sleep began, how late it woke)``.
+    """
+
+    def __init__(self, *, tick_s: float = 0.002, threshold_s: float = 0.01, realtime_priority: int = 0) -> None:
+        self.tick_s, self.threshold_s = tick_s, threshold_s
+        self.realtime_priority = realtime_priority
+        self.stalls: list[tuple[float, float]] = []
+        self.above_the_graph = False
+        """Whether it got its ``SCHED_FIFO`` priority (otherwise the graph's load can delay it too)."""
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="stall-witness", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        if self.realtime_priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+                self.above_the_graph = True
+            except OSError:
+                pass
+        last = time.monotonic()
+        while not self._stop.is_set():
+            time.sleep(self.tick_s)
+            now = time.monotonic()
+            late = now - last - self.tick_s
+            if late > self.threshold_s:
+                self.stalls.append((last, late))
+            last = now
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+    def near(self, t: float, window_s: float) -> bool:
+        """True when a stall began within ``window_s`` before ``t`` (or during it)."""
+        return any(s <= t <= s + late + window_s for s, late in self.stalls)
+
+
 # --- the probe ----------------------------------------------------------------------------------------
 
 
 class BenchMonitor(Monitor):
-    """The launcher's monitor plus the benchmark's probes (arrival times on the monotonic clock)."""
+    """The launcher's monitor plus a probe of the VPC's output content and solve times (no timing)."""
 
     def __init__(self) -> None:
         super().__init__(node_name="spiral_avoid_bench_probe")
-        from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64
 
         from spiral_avoid.nodes import topics
 
-        self.vpc: list[tuple[float, float, float, float]] = []
-        """(arrival, stamp, thrust N, yaw rate)"""
-        self.setpoints: list[tuple[float, float, float, float]] = []
-        self.clock: list[tuple[float, float]] = []
+        self.vpc: dict[int, tuple[float, float, bool]] = {}
+        """instant index -> (thrust N, yaw rate rad/s, is a fallback)"""
         self.solve_times: list[float] = []
-
-        def stamp(msg: Any) -> float:
-            return float(msg.header.stamp.sec) + 1e-9 * float(msg.header.stamp.nanosec)
+        period = float(load_params()["resolution_supervisor"]["control_period_s"])
 
         def on_vpc(m: Any) -> None:
-            self.vpc.append((time.monotonic(), stamp(m), float(m.position[0]), float(m.position[1])))
-
-        def on_setpoint(m: Any) -> None:
-            self.setpoints.append((time.monotonic(), stamp(m), float(m.position[0]), float(m.position[1])))
-
-        def on_clock(m: Any) -> None:
-            self.clock.append((time.monotonic(), float(m.clock.sec) + 1e-9 * float(m.clock.nanosec)))
+            stamp = float(m.header.stamp.sec) + 1e-9 * float(m.header.stamp.nanosec)
+            self.vpc[round(stamp / period)] = (float(m.position[0]), float(m.position[1]), m.header.frame_id != "")
 
         def on_solve(m: Any) -> None:
             self.solve_times.append(float(m.data))
 
-        for msg_type, topic, cb in (
-            (JointState, topics.VPC_OUTPUT, on_vpc),
-            (JointState, topics.SETPOINT, on_setpoint),
-            (Clock, topics.CLOCK, on_clock),
-            (Float64, topics.VPC_SOLVE_TIME, on_solve),
-        ):
-            self.node.create_subscription(msg_type, topic.name, cb, topics.qos_for(topic))
+
+        self.node.create_subscription(JointState, topics.VPC_OUTPUT.name, on_vpc,
+                                      topics.stream_qos(topics.VPC_OUTPUT, depth=200))
+        self.node.create_subscription(Float64, topics.VPC_SOLVE_TIME.name, on_solve,
+                                      topics.stream_qos(topics.VPC_SOLVE_TIME, depth=200))
 
 
 # --- CPU ----------------------------------------------------------------------------------------------
@@ -203,156 +296,206 @@ class CpuSampler:
         return {n: 100.0 * (self.end[n] - self.start[n]) / wall for n in self.start if n in self.end}
 
 
-# --- statistics ---------------------------------------------------------------------------------------
+# --- analysis ----------------------------------------------------------------------------------------
 
 
 def pct(values: Sequence[float], q: float) -> float:
-    return float(np.percentile(np.asarray(values, dtype=float), q)) if values else math.nan
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else math.nan
 
 
 def summary_ms(values: Sequence[float]) -> dict[str, float | int]:
-    """p50 / p99 / max of values given in seconds, in ms."""
-    if not values:
+    """n and p50 / p99 / max of values given in seconds, in ms."""
+    if not len(values):
         return {"n": 0, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
     return {
         "n": len(values),
         "p50_ms": 1e3 * pct(values, 50),
         "p99_ms": 1e3 * pct(values, 99),
-        "max_ms": 1e3 * max(values),
+        "max_ms": 1e3 * float(max(values)),
     }
 
 
-def jitter(samples: Sequence[tuple[float, float]], period: float) -> tuple[list[float], int, int]:
-    """(|interval - period| for consecutive instants, missed instants, received instants) of (arrival, stamp)."""
-    by_k: dict[int, float] = {}
-    for arrival, stamp in samples:
-        by_k.setdefault(round(stamp / period), arrival)
-    if not by_k:
-        return [], 0, 0
-    ks = sorted(by_k)
-    dev = [abs((by_k[b] - by_k[a]) - period) for a, b in itertools.pairwise(ks) if b == a + 1]
-    missed = (ks[-1] - ks[0] + 1) - len(ks)
-    return dev, missed, len(ks)
+def read_trace(path: Path, period_s: float) -> dict[int, float]:
+    """A node's loop trace (``instant_s,wall_s`` CSV) as instant index -> wall time of its first serving."""
+    out: dict[int, float] = {}
+    try:
+        with path.open(encoding="utf-8", newline="") as f:
+            for row in csv.DictReader(f):
+                try:
+                    k = round(float(row["instant_s"]) / period_s)
+                    out.setdefault(k, float(row["wall_s"]))
+                except (KeyError, TypeError, ValueError):
+                    continue  # a line cut short by the node's shutdown
+    except OSError:
+        pass
+    return out
 
 
-def wire_latency(
-    outputs: Sequence[tuple[float, float, float, float]], wire: Sequence[tuple[float, float, float]], window_s: float
+def period_jitter(
+    times: Mapping[int, float], k0: int, k1: int, wall_period_s: float
 ) -> tuple[list[float], int]:
-    """Latency from each output's arrival to the first SET_ATTITUDE_TARGET carrying its command.
+    """(|interval - wall period| of consecutive instants, instants missed) over instants ``k0..k1``."""
+    ks = [k for k in range(k0, k1 + 1) if k in times]
+    dev = [abs(times[b] - times[a] - wall_period_s) for a, b in itertools.pairwise(ks) if b == a + 1]
+    return dev, (k1 - k0 + 1) - len(ks)
 
-    Only datagrams within ``window_s`` (wall) after the arrival count: saturated commands repeat, and a
-    command the supervisor never forwarded must stay unmatched, not pair with a later identical one.
+
+def on_wire(thrust_n: float, yaw_rate: float) -> tuple[float, float]:
+    """A command as SET_ATTITUDE_TARGET carries it: (float32 of F / 13 N clamped to [0, 1], float32 yaw rate)."""
+    return float(np.float32(min(1.0, max(0.0, thrust_n / FULL_SCALE_N)))), float(np.float32(yaw_rate))
+
+
+def same_on_wire(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    return abs(a[0] - b[0]) <= 1e-7 and abs(a[1] - b[1]) <= 1e-9
+
+
+WIRE_MATCH_S = 0.002
+"""A datagram belongs to the bridge's send of an instant if the tap received it within this long before
+the bridge recorded the send (the bridge records after ``sendto`` returns)."""
+
+
+def match_wire(
+    sent: Mapping[int, float], wire: Sequence[tuple[float, float, float]]
+) -> dict[int, tuple[float, float, float]]:
+    """The SET_ATTITUDE_TARGET of each instant the bridge forwarded: instant -> (kernel time, thrust, yaw rate).
+
+    ``sent`` is the bridge's own trace (instant -> wall time it recorded the send, after ``sendto``
+    returned); ``wire`` the tap's ``(kernel time, thrust, yaw rate)``. Each instant takes the last
+    datagram the tap received in ``[sent - WIRE_MATCH_S, sent]``, so the bridge's gap fills and its
+    stream before forwarding (not new instants in its trace) are never taken for a setpoint, and an
+    instant whose datagram never arrived stays unmatched (missed on the wire).
     """
-    lat: list[float] = []
-    unmatched = 0
     times = [w[0] for w in wire]
-    for arrival, _stamp, thrust, yaw_rate in outputs:
-        thr32 = float(np.float32(min(1.0, max(0.0, thrust / FULL_SCALE_N))))
-        yaw32 = float(np.float32(yaw_rate))
-        i = int(np.searchsorted(times, arrival - 0.002))  # the probe may see the output a hair after the bridge
-        hit = None
-        for j in range(i, len(wire)):
-            tw, th, yr = wire[j]
-            if tw > arrival + window_s:
-                break
-            if abs(th - thr32) <= 1e-7 and abs(yr - yaw32) <= 1e-9:
-                hit = tw
-                break
-        if hit is None:
-            unmatched += 1
-        else:
-            lat.append(max(0.0, hit - arrival))
-    return lat, unmatched
+    out: dict[int, tuple[float, float, float]] = {}
+    for k, w in sent.items():
+        i = bisect.bisect_right(times, w + 1e-4) - 1  # 0.1 ms for the two clocks' reads
+        if i >= 0 and times[i] >= w - WIRE_MATCH_S:
+            out[k] = wire[i]
+    return out
 
 
-def running_only(samples: Sequence[Any], start: float | None, end: float | None) -> list[Any]:
-    if start is None:
-        return []
-    return [s for s in samples if s[1] >= start - 1e-9 and (end is None or s[1] <= end + 1e-9)]
+def forwarded_unchanged(vpc: tuple[float, float, bool], setpoint: tuple[float, float] | None) -> bool:
+    """True when the setpoint of the VPC output's instant (as the wire carried it) is the VPC's command."""
+    thrust, yaw_rate, fallback = vpc
+    if setpoint is None or fallback:
+        return False
+    return same_on_wire(on_wire(thrust, yaw_rate), setpoint)
 
 
-def analyse(mon: BenchMonitor, tap: MavlinkTap, cpu: CpuSampler, period: float, rate: float) -> dict[str, Any]:
+STALL_WINDOW_S = 0.15
+"""A missed instant within this long after a machine stall is put down to the stall."""
+
+
+def missed_instants(times: Mapping[int, float], k0: int, k1: int) -> list[int]:
+    return [k for k in range(k0, k1 + 1) if k not in times]
+
+
+def analyse(
+    mon: BenchMonitor,
+    tap: MavlinkTap,
+    cpu: CpuSampler,
+    trace_dir: Path,
+    period: float,
+    rate: float,
+    witness: StallWitness | None = None,
+) -> dict[str, Any]:
+    """Every measure of one run (see the module docstring), from the traces, the tap and the probe."""
     sim = mon.sim()
-    start = float(sim["encounter_start_s"]) if sim.get("encounter_start_s") else None
-    end = start + float(sim.get("encounter_time_s", "nan")) if start is not None else None
-    vpc = running_only(mon.vpc, start, end)
-    sps = running_only(mon.setpoints, start, end)
-    clk = running_only(mon.clock, start, end)
-    vpc_dev, vpc_missed, vpc_n = jitter([(a, s) for a, s, *_ in vpc], period)
-    sp_dev, sp_missed, sp_n = jitter([(a, s) for a, s, *_ in sps], period)
-    clk_dev, _, clk_n = jitter(clk, period)
-    clock_at = {round(st / period): a for a, st in clk}
-    after_clock = {
-        name: [a - clock_at[round(st / period)] for a, st, *_ in samples if round(st / period) in clock_at]
-        for name, samples in (("vpc_output", vpc), ("setpoint_active", sps))
+    start = float(sim["encounter_start_s"]) if sim.get("encounter_start_s") else math.nan
+    enc_time = float(sim.get("encounter_time_s", "nan") or "nan")
+    loops = {name: read_trace(trace_dir / f"{name}.csv", period) for name, _ in LOOP_NODES}
+    on_the_wire = match_wire(loops["mavlink_bridge"], sorted(tap.setpoints))
+    wire = {k: v[0] for k, v in on_the_wire.items()}
+    loops[WIRE] = wire
+    res: dict[str, Any] = {"jitter": {}, "missed": {}}
+    if not (math.isfinite(start) and math.isfinite(enc_time)):
+        return res
+    # The instants whose commands fly in the encounter: t_k0 = its start .. the one before its end.
+    k0, k1 = round(start / period), round((start + enc_time) / period) - 1
+    vpc_t, clk_t = loops["vpc_controller"], loops["quadrotor_sim"]
+    res["missed_near_stall"] = {}
+    for name, times in loops.items():
+        dev, missed = period_jitter(times, k0, k1, period / rate)
+        res["jitter"][name] = summary_ms(dev)
+        res["missed"][name] = missed
+        if witness is not None:
+            res["missed_near_stall"][name] = sum(
+                1 for k in missed_instants(times, k0, k1) if k in clk_t and witness.near(clk_t[k], STALL_WINDOW_S)
+            )
+    if witness is not None and k0 in clk_t:
+        w0, w1 = clk_t[k0], clk_t.get(k1, math.inf)
+        stalls = [late for t, late in witness.stalls if w0 <= t <= w1]
+        res["machine_stalls"] = {**summary_ms(stalls), "threshold_ms": 1e3 * witness.threshold_s,
+                                 "witness_above_the_graph": witness.above_the_graph}
+    latency: list[float] = []
+    not_forwarded = negative = 0
+    for k, out in mon.vpc.items():
+        if not (k0 <= k <= k1) or k not in vpc_t:
+            continue
+        carried = on_the_wire.get(k)
+        if carried is not None and forwarded_unchanged(out, (carried[1], carried[2])):
+            lat = wire[k] - vpc_t[k]
+            if lat < 0.0:  # on the wire before its tick: a mismatch, not a latency
+                negative += 1
+            else:
+                latency.append(lat)
+        else:
+            not_forwarded += 1
+    res["vpc_tick_to_wire"] = {**summary_ms(latency), "not_forwarded": not_forwarded, "negative": negative}
+    res["clock_to_vpc_tick"] = summary_ms([vpc_t[k] - clk_t[k] for k in range(k0, k1 + 1) if k in vpc_t and k in clk_t])
+    res["instants"] = k1 - k0 + 1
+    res["sim"] = {
+        "overruns": int(sim.get("overruns", "0") or 0),
+        "max_step_lateness_ms": float(sim.get("max_step_lateness_ms", "nan") or "nan"),
+        "achieved_real_time_factor": float(sim.get("achieved_real_time_factor", "nan") or "nan"),
     }
-    wire = sorted(tap.setpoints)
-    window = MATCH_WINDOW_PERIODS * period / rate
-    vpc_lat, vpc_unmatched = wire_latency(vpc, wire, window)
-    sp_lat, sp_unmatched = wire_latency(sps, wire, window)
-    return {
-        "jitter": {
-            "vpc_output": summary_ms(vpc_dev),
-            "setpoint_active": summary_ms(sp_dev),
-            "clock": summary_ms(clk_dev),
-        },
-        "delay_after_clock": {k: summary_ms(v) for k, v in after_clock.items()},
-        "ticks": {
-            "vpc_output_received": vpc_n,
-            "vpc_output_missed": vpc_missed,
-            "setpoint_received": sp_n,
-            "setpoint_missed": sp_missed,
-            "clock_received": clk_n,
-            "sim_overruns": int(sim.get("overruns", "0") or 0),
-            "sim_max_step_lateness_ms": float(sim.get("max_step_lateness_ms", "nan") or "nan"),
-            "sim_achieved_real_time_factor": float(sim.get("achieved_real_time_factor", "nan") or "nan"),
-        },
-        "latency": {
-            "vpc_output_to_wire": {**summary_ms(vpc_lat), "unmatched": vpc_unmatched},
-            "setpoint_to_wire": {**summary_ms(sp_lat), "unmatched": sp_unmatched},
-        },
-        "vpc_solve": summary_ms(mon.solve_times),
-        "cpu_percent_of_one_core": {k: round(v, 1) for k, v in cpu.percent().items()},
-        "wire_setpoints": len(wire),
-    }
+    res["scheduling"] = {n: mon.diagnostics.get(n, {}).get("scheduling", "?") for n, _ in LOOP_NODES}
+    res["scheduling"]["tap"] = tap.scheduling
+    res["vpc_solve"] = summary_ms(mon.solve_times)
+    res["vpc_outputs"] = sum(1 for k in mon.vpc if k0 <= k <= k1)
+    res["cpu_percent_of_one_core"] = {k: round(v, 1) for k, v in cpu.percent().items()}
+    return res
 
 
 def print_report(res: Mapping[str, Any], out: Any) -> None:
-    def row(name: str, s: Mapping[str, Any]) -> str:
-        return f"  {name:32s} n={s['n']:6d}  p50 {s['p50_ms']:7.3f}  p99 {s['p99_ms']:7.3f}  max {s['max_ms']:8.3f} ms"
+    def row(name: str, s: Mapping[str, Any], extra: str = "") -> str:
+        return (f"  {name:40s} n={s['n']:6d}  p50 {s['p50_ms']:7.3f}  p99 {s['p99_ms']:7.3f}  "
+                f"max {s['max_ms']:8.3f} ms{extra}")
 
     print(
-        f"graph benchmark: {res['duration_s']:g} s of sim time at rate {res['rate']:g}, encounter "
-        f"{res['encounter']} (outcome {res['outcome']}, VPC active {res['vpc_active_s']:.1f} s), "
-        f"{os.cpu_count()} CPUs",
+        f"[{res['mode']}] {res['duration_s']:g} s of sim time at rate {res['rate']:g}, encounter "
+        f"{res['encounter']} (outcome {res['outcome']}, {res.get('vpc_outputs', 0)} VPC outputs), "
+        f"{os.cpu_count()} CPUs, load before {res['load_before']:.2f}",
         file=out,
     )
-    print("control-period jitter |interval - 25 ms| (arrival at a probe):", file=out)
-    for k, name in (
-        ("vpc_output", "/vpc/output (VPC timer)"),
-        ("setpoint_active", "/setpoint/active (supervisor)"),
-        ("clock", "/clock (sim pacing)"),
-    ):
-        print(row(name, res["jitter"][k]), file=out)
-    print("tick delay after the /clock of the same instant (same probe):", file=out)
-    for k, name in (("vpc_output", "/vpc/output"), ("setpoint_active", "/setpoint/active")):
-        print(row(name, res["delay_after_clock"][k]), file=out)
-    t = res["ticks"]
-    print(
-        f"missed ticks: /vpc/output {t['vpc_output_missed']} of {t['vpc_output_received'] + t['vpc_output_missed']}, "
-        f"/setpoint/active {t['setpoint_missed']} of {t['setpoint_received'] + t['setpoint_missed']}; "
-        f"sim overruns {t['sim_overruns']} (max step lateness {t['sim_max_step_lateness_ms']:.1f} ms), "
-        f"achieved real-time factor {t['sim_achieved_real_time_factor']:.3f}",
-        file=out,
-    )
-    lat = res["latency"]
-    print("latency to SET_ATTITUDE_TARGET on the wire:", file=out)
-    for key, name in (("vpc_output_to_wire", "/vpc/output -> wire"), ("setpoint_to_wire", "/setpoint/active -> wire")):
-        print(row(name, lat[key]) + f"  unmatched {lat[key]['unmatched']}", file=out)
+    if "instants" not in res:
+        print("  no running phase: nothing measured (see the launch logs)", file=out)
+        return
+    print(f"  control-period jitter |interval - {1e3 * res['period_s'] / res['rate']:g} ms| over "
+          f"{res['instants']} instants:", file=out)
+    names = dict(LOOP_NODES)
+    names[WIRE] = "SET_ATTITUDE_TARGET on the wire"
+    for key, what in names.items():
+        label = f"{key}: {what}" if key != WIRE else f"tap: {what} (kernel rx)"
+        print(row(label, res["jitter"][key], f"  missed {res['missed'][key]}"), file=out)
+    ms_ = res.get("machine_stalls")
+    if ms_ is not None:
+        near = res.get("missed_near_stall", {})
+        who = "above every node" if ms_["witness_above_the_graph"] else "at normal priority"
+        print(f"  machine stalls (a sleep loop {who} woke > {ms_['threshold_ms']:g} ms late): {ms_['n']}, "
+              f"max {ms_['max_ms']:.1f} ms; missed ticks within {1e3 * STALL_WINDOW_S:g} ms after one: "
+              + ", ".join(f"{k} {v}" for k, v in near.items()), file=out)
+    sim = res["sim"]
+    print(f"  sim overruns {sim['overruns']} (max step lateness {sim['max_step_lateness_ms']:.1f} ms), "
+          f"achieved real-time factor {sim['achieved_real_time_factor']:.3f}", file=out)
+    lat = res["vpc_tick_to_wire"]
+    print(row("VPC tick -> SET_ATTITUDE_TARGET on the wire", lat,
+              f"  not forwarded {lat['not_forwarded']}, negative {lat['negative']}"), file=out)
+    print(row("/clock published -> VPC tick", res["clock_to_vpc_tick"]), file=out)
     print(row("VPC solve (wall, in node)", res["vpc_solve"]), file=out)
-    print("CPU, % of one core over the running phase:", file=out)
-    for k, v in sorted(res["cpu_percent_of_one_core"].items(), key=lambda kv: -kv[1]):
-        print(f"  {k:32s} {v:6.1f} %", file=out)
+    cpu = ", ".join(f"{k} {v:.1f}" for k, v in sorted(res["cpu_percent_of_one_core"].items(), key=lambda kv: -kv[1]))
+    print(f"  CPU, % of one core: {cpu}", file=out)
+    print(f"  scheduling: {res['scheduling'].get('vpc_controller', '?')} (vpc_controller)", file=out)
 
 
 def _finite_or_none(obj: Any) -> Any:
@@ -366,22 +509,19 @@ def _finite_or_none(obj: Any) -> Any:
     return obj
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m spiral_avoid.bench.graph", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help=f"{QUICK_DURATION_S:g} s of sim time (CI)")
-    ap.add_argument("--duration", type=float, default=None, help=f"sim seconds (default {DEFAULT_DURATION_S:g})")
-    ap.add_argument("--rate", type=float, default=1.0, help="real-time factor (default 1)")
-    ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help="collision encounter seed")
-    ap.add_argument("--json", action="store_true", help="also print the results as one JSON line")
-    args = ap.parse_args(argv)
-    duration = args.duration if args.duration is not None else (QUICK_DURATION_S if args.quick else DEFAULT_DURATION_S)
+def bench_once(realtime: bool, duration: float, rate: float, seed: int) -> tuple[int, dict[str, Any]]:
+    """One launch of the graph with the tap and the probe; (launch exit status, results)."""
     params = load_params()
     period = float(params["resolution_supervisor"]["control_period_s"])
-    enc = generate_encounter("collision", args.seed, EncounterConfig.from_params(params["quadrotor_sim"]))
+    enc = generate_encounter("collision", seed, EncounterConfig.from_params(params["quadrotor_sim"]))
     bridge_port = free_udp_port()
-    tap = MavlinkTap(bridge_port)
+    tap = MavlinkTap(bridge_port, realtime_priority=GRAPH_PRIORITIES["mavlink_bridge"] if realtime else 0)
+    # in both modes: a witness of the machine, not of the graph (it costs ~1 % of a core)
+    witness = StallWitness(realtime_priority=max(GRAPH_PRIORITIES.values()) + 10)
     cpu = CpuSampler()
     holder: dict[str, BenchMonitor] = {}
+    trace_dir = Path(tempfile.mkdtemp(prefix="spiral_avoid_bench_trace_"))
+    load_before = os.getloadavg()[0]
 
     def factory() -> BenchMonitor:
         holder["mon"] = BenchMonitor()
@@ -389,36 +529,69 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     cfg = GraphConfig(
         encounter=enc,
-        rate=args.rate,
+        rate=rate,
         duration_s=duration,
         offboard_port=bridge_port,
         sim_overrides={"offboard_remote_port": tap.port},
+        node_overrides={name: {"timing_trace_dir": str(trace_dir)} for name, _ in LOOP_NODES},
+        realtime=realtime,
     )
-    # The monitor is closed inside run_graph; analyse from the samples it gathered (plain lists).
     try:
         code, rec = run_graph(cfg, quiet=True, on_spin=cpu.hook, monitor_factory=factory)
     finally:
         tap.close()
+        witness.close()
+    res = analyse(holder["mon"], tap, cpu, trace_dir, period, rate, witness)
     mon = holder["mon"]
-    res = analyse(mon, tap, cpu, period, args.rate)
-    vpc_stamps = [s for _, s, *_ in mon.vpc]
     res.update(
         {
+            "mode": "realtime" if realtime else "normal",
             "duration_s": duration,
-            "rate": args.rate,
-            "encounter": f"collision/{args.seed}",
+            "rate": rate,
+            "period_s": period,
+            "encounter": f"collision/{seed}",
             "outcome": rec.get("outcome"),
             "status": rec.get("status"),
-            "vpc_active_s": (max(vpc_stamps) - min(vpc_stamps)) if vpc_stamps else 0.0,
+            "load_before": load_before,
             "cpus": os.cpu_count(),
             "median_vpc_solve_ms": 1e3 * statistics.median(mon.solve_times) if mon.solve_times else None,
             "log_dir": rec.get("log_dir"),
+            "trace_dir": str(trace_dir),
         }
     )
-    print_report(res, sys.stdout)
+    return code, res
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m spiral_avoid.bench.graph", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help=f"{QUICK_DURATION_S:g} s of sim time per mode (CI)")
+    ap.add_argument("--duration", type=float, default=None, help=f"sim seconds (default {DEFAULT_DURATION_S:g})")
+    ap.add_argument("--rate", type=float, default=1.0, help="real-time factor (default 1)")
+    ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help="collision encounter seed")
+    ap.add_argument(
+        "--scheduling",
+        choices=("both", "normal", "realtime"),
+        default="both",
+        help="normal scheduling (the baseline), the launcher's --realtime, or both in this order (default)",
+    )
+    ap.add_argument("--json", action="store_true", help="also print the results as one JSON line")
+    args = ap.parse_args(argv)
+    duration = args.duration if args.duration is not None else (QUICK_DURATION_S if args.quick else DEFAULT_DURATION_S)
+    if not (duration > 0.0 and args.rate > 0.0):
+        print("bench.graph: --duration and --rate must be > 0", file=sys.stderr)
+        return 2
+    modes = {"both": (False, True), "normal": (False,), "realtime": (True,)}[args.scheduling]
+    results: list[dict[str, Any]] = []
+    status = 0
+    for realtime in modes:
+        code, res = bench_once(realtime, duration, args.rate, args.seed)
+        print_report(res, sys.stdout)
+        sys.stdout.flush()
+        results.append(res)
+        status = status or code
     if args.json:
-        print(json.dumps(_finite_or_none(res), sort_keys=True, allow_nan=False))
-    return code
+        print(json.dumps(_finite_or_none({"runs": results}), sort_keys=True, allow_nan=False))
+    return status
 
 
 if __name__ == "__main__":
