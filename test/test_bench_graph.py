@@ -88,7 +88,7 @@ def test_the_tap_relays_both_ways_and_stamps_each_setpoint() -> None:
         (t, thrust, yaw_rate), = tap.setpoints
         assert before - 1e-3 <= t <= time.monotonic()
         assert thrust == pytest.approx(6.5 / 13.0, abs=1e-6) and yaw_rate == pytest.approx(0.1, abs=1e-7)
-        assert match_wire({50: t + 0.01}, tap.setpoints) == {}  # 10 ms before the send: not its datagram
+        assert match_wire({50: t + 0.02}, tap.setpoints) == {}  # 20 ms before the send: not its datagram
         assert match_wire({50: t + 1e-4}, tap.setpoints) == {50: (t, thrust, yaw_rate)}
     finally:
         tap.close()
@@ -135,7 +135,7 @@ def test_each_instant_the_bridge_sent_takes_the_datagram_the_tap_saw_just_before
     sent = {10: 1.0003, 11: 1.0252, 12: 1.0501, 13: 1.0761}  # k=12's datagram never reached the tap
     got = match_wire(sent, wire)
     assert got == {10: wire[0], 11: wire[1], 13: wire[3]}
-    assert match_wire({11: 1.0252 + 0.003}, wire) == {}  # too long before the send: not its datagram
+    assert match_wire({11: 1.0252 + 0.011}, wire) == {}  # too long before the send: not its datagram
 
 
 def test_missed_ticks_are_put_down_to_a_machine_stall_only_right_after_one() -> None:

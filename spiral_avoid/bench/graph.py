@@ -349,7 +349,7 @@ def same_on_wire(a: tuple[float, float], b: tuple[float, float]) -> bool:
     return abs(a[0] - b[0]) <= 1e-7 and abs(a[1] - b[1]) <= 1e-9
 
 
-WIRE_MATCH_S = 0.002
+WIRE_MATCH_S = 0.01
 """A datagram belongs to the bridge's send of an instant if the tap received it within this long before
 the bridge recorded the send (the bridge records after ``sendto`` returns)."""
 
@@ -362,8 +362,10 @@ def match_wire(
     ``sent`` is the bridge's own trace (instant -> wall time it recorded the send, after ``sendto``
     returned); ``wire`` the tap's ``(kernel time, thrust, yaw rate)``. Each instant takes the last
     datagram the tap received in ``[sent - WIRE_MATCH_S, sent]``, so the bridge's gap fills and its
-    stream before forwarding (not new instants in its trace) are never taken for a setpoint, and an
-    instant whose datagram never arrived stays unmatched (missed on the wire).
+    stream before forwarding (not new instants in its trace, and at least 1.5 periods after the send
+    they repeat) are never taken for a setpoint, and an instant whose datagram never arrived stays
+    unmatched (missed on the wire), as does one whose bridge was descheduled for longer than the
+    window between ``sendto`` and its record.
     """
     times = [w[0] for w in wire]
     out: dict[int, tuple[float, float, float]] = {}
