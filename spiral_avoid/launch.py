@@ -732,6 +732,10 @@ def k_s_stamp_of(mon: Monitor, period: float) -> float | None:
     return mon.mode_sim_t.get("resolved")
 
 
+LOOP_KEYS = ("loop_jitter_p50_ms", "loop_jitter_p99_ms", "loop_jitter_max_ms", "loop_intervals", "loop_ticks_missed")
+"""The loop-timing values of a node's /diagnostics copied into the outcome record."""
+
+
 def outcome_record(
     mon: Monitor,
     graph: Graph,
@@ -746,7 +750,9 @@ def outcome_record(
     Keys: ``status``, ``outcome`` (collision | successful | unsuccessful, the campaign's rule),
     ``min_range_m``, ``t_min_range_s``, ``collision``, ``k_d_s``, ``k_s_s`` (null when it did not
     happen), ``decision`` (branch, explanation, rules, ... from /avoidance/decision; null if none),
-    ``min_j_psi``, ``nodes_exit_codes`` (the recorder's too when recording), ``encounter`` (the
+    ``min_j_psi``, ``nodes_exit_codes`` (the recorder's too when recording), ``nodes_scheduling``
+    (each node's ``scheduling`` report, e.g. its SCHED_FIFO priority), ``loop_timing`` (the 40 Hz
+    loops' own jitter reports, :data:`LOOP_KEYS`, over each node's life), ``encounter`` (the
     record), ``bag`` and ``replay_command`` (null unless recording; ``recorder_summary``: the
     recorder's last line), ``plot`` (``path``, ``samples``, ``k_d``, ``k_s`` indices; null unless
     plotting), the sim's counters and the plumbing.
@@ -808,6 +814,13 @@ def outcome_record(
                 "failsafe",
             )
         },
+        "realtime": cfg.realtime,
+        "nodes_scheduling": {n: mon.diagnostics.get(n, {}).get("scheduling") for n in NODES},
+        "loop_timing": {
+            n: {k: d[k] for k in LOOP_KEYS if k in d}
+            for n in NODES
+            if "loop_intervals" in (d := mon.diagnostics.get(n, {}))
+        },
         "domain_id": cfg.domain_id,
         "offboard_port": graph.offboard_port,
         "gcs_port": cfg.gcs_port or None,
@@ -840,6 +853,12 @@ def print_outcome(rec: Mapping[str, Any], out: IO[str]) -> None:
         "(encounter time)",
         file=out,
     )
+    sched = rec.get("nodes_scheduling") or {}
+    if rec.get("realtime"):
+        fifo = [n for n, s in sched.items() if s and s.startswith("SCHED_FIFO")]
+        refused = {n: s for n, s in sched.items() if n not in fifo}
+        print(f"  scheduling: SCHED_FIFO on {len(fifo)} of {len(sched)} nodes"
+              + (f"; not: {refused}" if refused else ""), file=out)
     bad = {n: c for n, c in rec["nodes_exit_codes"].items() if c != 0}
     print("  nodes: all exited cleanly" if not bad else f"  nodes: NOT clean: {bad}", file=out)
     if rec.get("bag"):

@@ -165,6 +165,15 @@ def test_the_graph_flies_the_encounter_like_the_in_process_loop(tmp_path: Path) 
     assert rec["k_d_s"] == pytest.approx(ref.k_d_s, abs=1e-9), context
     assert abs(rec["min_range_m"] - ref.min_range_m) < MIN_RANGE_TOL_M, (rec["min_range_m"], ref.min_range_m, context)
     assert abs(rec["k_s_s"] - ref.k_s_s) < K_S_TOL_S, (rec["k_s_s"], ref.k_s_s, context)
+    # Each 40 Hz loop reported its own timing (over its life: the encounter's instants and more),
+    # and without --realtime every node ran under normal scheduling.
+    steps = round(rec["duration_s"] / 0.025)
+    assert set(rec["loop_timing"]) == {"quadrotor_sim", "vpc_controller", "resolution_supervisor", "mavlink_bridge"}
+    for node, lt in rec["loop_timing"].items():
+        assert int(lt["loop_intervals"]) >= steps - 40 * RATE, (node, lt)  # reports come once a wall second
+        assert float(lt["loop_jitter_p50_ms"]) <= float(lt["loop_jitter_p99_ms"]) <= float(lt["loop_jitter_max_ms"])
+    assert rec["realtime"] is False
+    assert set(rec["nodes_scheduling"].values()) == {"normal scheduling"}, rec["nodes_scheduling"]
 
 
 class Launch:
