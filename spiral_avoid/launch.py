@@ -858,7 +858,7 @@ def print_outcome(rec: Mapping[str, Any], out: IO[str]) -> None:
         fifo = [n for n, s in sched.items() if s and s.startswith("SCHED_FIFO")]
         refused = {n: s for n, s in sched.items() if n not in fifo}
         print(f"  scheduling: SCHED_FIFO on {len(fifo)} of {len(sched)} nodes"
-              + (f"; not: {refused}" if refused else ""), file=out)
+              + ("".join(f"\n    {n}: {s or 'no report'}" for n, s in refused.items())), file=out)
     bad = {n: c for n, c in rec["nodes_exit_codes"].items() if c != 0}
     print("  nodes: all exited cleanly" if not bad else f"  nodes: NOT clean: {bad}", file=out)
     if rec.get("bag"):

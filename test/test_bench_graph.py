@@ -13,7 +13,7 @@ import pytest
 from spiral_avoid.bench.graph import (
     SO_TIMESTAMPNS,
     MavlinkTap,
-    StallWitness,
+    analyse,
     forwarded_unchanged,
     kernel_rx_time,
     match_wire,
@@ -23,6 +23,7 @@ from spiral_avoid.bench.graph import (
     read_trace,
     realtime_to_monotonic_offset,
 )
+from spiral_avoid.bench.stall_witness import StallWitness
 from spiral_avoid.mavlink.codec import MavlinkEncoder
 
 T = 0.025
@@ -100,6 +101,8 @@ def test_a_trace_cut_short_keeps_every_whole_line(tmp_path: Path) -> None:
     p = tmp_path / "vpc_controller.csv"
     p.write_text("instant_s,wall_s\n0.025000,10.0\n0.050000,10.025\n0.050000,10.030\n0.0750")
     assert read_trace(p, T) == {1: 10.0, 2: 10.025}  # a repeated instant keeps its first serving
+    p.write_text("instant_s,wall_s\n0.025000,10.0\n0.075000,10.07")  # cut inside the wall time
+    assert read_trace(p, T) == {1: 10.0}
     assert read_trace(tmp_path / "missing.csv", T) == {}
 
 
@@ -147,3 +150,68 @@ def test_missed_ticks_are_put_down_to_a_machine_stall_only_right_after_one() -> 
     assert not w.near(10.08 + 0.151, 0.15)
     assert not w.near(9.99, 0.15)  # before it
     assert missed_instants({1: 0.0, 2: 0.0, 4: 0.0}, 1, 5) == [3, 5]
+
+
+class _Mon:
+    """The parts of the bench's monitor that :func:`analyse` reads (plain data)."""
+
+    def __init__(self, vpc: dict[int, tuple[float, float, bool]]) -> None:
+        self.vpc = vpc
+        self.solve_times = [0.0005] * len(vpc)
+        self.diagnostics = {n: {"scheduling": "normal scheduling"} for n in
+                            ("quadrotor_sim", "vpc_controller", "resolution_supervisor", "mavlink_bridge")}
+
+    def sim(self) -> dict[str, str]:
+        return {"encounter_start_s": "2.5", "encounter_time_s": "1.0", "overruns": "0",
+                "max_step_lateness_ms": "0.5", "achieved_real_time_factor": "1.0"}
+
+
+class _Tap:
+    def __init__(self, setpoints: list[tuple[float, float, float]]) -> None:
+        self.setpoints = setpoints
+        self.scheduling = "normal scheduling"
+
+
+class _Cpu:
+    def percent(self) -> dict[str, float]:
+        return {"vpc_controller": 12.0}
+
+
+def test_analyse_measures_each_loop_over_the_encounter_and_puts_misses_down_to_stalls(tmp_path: Path) -> None:
+    k0, k1 = 100, 139  # encounter from 2.5 s for 1.0 s: the instants whose commands fly in it
+    wall0 = 1000.0
+
+    def due(k: int) -> float:
+        return wall0 + (k - k0) * T
+
+    def write(name: str, walls: dict[int, float]) -> None:
+        lines = ["instant_s,wall_s"] + [f"{k * T:.6f},{w:.6f}" for k, w in sorted(walls.items())]
+        (tmp_path / f"{name}.csv").write_text("\n".join(lines) + "\n")
+
+    ks = [k for k in range(k0 - 5, k1 + 3)]  # the traces run before and after the encounter
+    served = [k for k in ks if k != 120]  # instant 120 lost by the VPC, supervisor and bridge
+    write("quadrotor_sim", {k: due(k) for k in ks})
+    vpc = {k: due(k) + 0.0006 + (0.001 if k == 110 else 0.0) for k in served}  # tick 110 is 1 ms late
+    write("vpc_controller", vpc)
+    write("resolution_supervisor", {k: vpc[k] + 0.0012 for k in served})
+    bridge = {k: vpc[k] + 0.002 for k in served}
+    write("mavlink_bridge", bridge)
+    cmd = {k: (6.5, 0.05, False) for k in served}
+    wire = [(bridge[k] - 5e-5, *on_wire(*cmd[k][:2])) for k in served if k != 130]
+    wire.append((bridge[130] - 5e-5, *on_wire(6.6, 0.0)))  # the supervisor sent regular control at 130
+    wire.sort()
+    witness = StallWitness()
+    witness.close()
+    witness.stalls = [(due(120) - 0.03, 0.05)]  # the machine stalled around instant 120
+    res = analyse(_Mon(cmd), _Tap(wire), _Cpu(), tmp_path, T, 1.0, witness)  # type: ignore[arg-type]
+    assert res["instants"] == 40
+    assert res["missed"] == {"quadrotor_sim": 0, "vpc_controller": 1, "resolution_supervisor": 1,
+                             "mavlink_bridge": 1, "wire": 1}
+    assert res["missed_near_stall"]["vpc_controller"] == 1 and res["missed_near_stall"]["wire"] == 1
+    assert res["jitter"]["quadrotor_sim"]["max_ms"] == pytest.approx(0.0, abs=1e-3)
+    assert res["jitter"]["vpc_controller"]["max_ms"] == pytest.approx(1.0, abs=1e-3)  # 110 late, 111 early
+    lat = res["vpc_tick_to_wire"]
+    assert lat["not_forwarded"] == 1 and lat["negative"] == 0
+    assert lat["n"] == 38 and lat["p50_ms"] == pytest.approx(1.95, abs=1e-3)
+    assert res["clock_to_vpc_tick"]["p50_ms"] == pytest.approx(0.6, abs=1e-3)
+    assert res["machine_stalls"]["n"] == 1

@@ -268,7 +268,8 @@ def test_a_node_that_dies_fails_the_launch_and_the_rest_are_stopped(tmp_path: Pa
         rec = json.loads(out.strip().splitlines()[-1])
         assert rec["status"] == "node_died"
         assert rec["nodes_exit_codes"]["vpc_controller"] == -signal.SIGKILL
-        assert all(c == 0 for n, c in rec["nodes_exit_codes"].items() if n != "vpc_controller"), rec
+        assert all(c == 0 for n, c in rec["nodes_exit_codes"].items() if n != "vpc_controller"), (
+            rec["nodes_exit_codes"], "".join(run.err)[-3000:])
         assert not [n for n, p in kids.items() if alive(p)]
     finally:
         run.kill()

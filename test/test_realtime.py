@@ -16,7 +16,7 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from node_harness import ROOT, Harness, node_status, run_to_exit, status_value
 
-from spiral_avoid.launch import Graph, GraphConfig
+from spiral_avoid.launch import NODES, Graph, GraphConfig
 from spiral_avoid.nodes import realtime, topics
 from spiral_avoid.nodes.realtime import GRAPH_PRIORITIES, apply_realtime_priority, process_thread_ids
 from spiral_avoid.sim.encounters import generate_encounter
@@ -168,6 +168,7 @@ def test_the_launchers_realtime_flag_gives_each_node_its_priority() -> None:
     rt = Graph(GraphConfig(encounter=enc, realtime=True)).overrides()
     got = {n: v["ros__parameters"].get("realtime_priority") for n, v in rt.items()}
     assert got == GRAPH_PRIORITIES
+    assert set(GRAPH_PRIORITIES) == set(NODES)  # every node the launcher starts, no other name
     # the clock source first, then the 40 Hz chain in the order it runs each period
     order = sorted(GRAPH_PRIORITIES, key=lambda n: -GRAPH_PRIORITIES[n])
     assert order[:4] == ["quadrotor_sim", "vpc_controller", "resolution_supervisor", "mavlink_bridge"]

@@ -59,16 +59,16 @@ from typing import Any
 
 import numpy as np
 
+from spiral_avoid.bench.stall_witness import StallWitness
 from spiral_avoid.core.params import load_params
 from spiral_avoid.launch import Graph, GraphConfig, Monitor, free_udp_port, run_graph
-from spiral_avoid.mavlink.codec import DatagramDecoder
+from spiral_avoid.mavlink.codec import DatagramDecoder, thrust_to_normalized
 from spiral_avoid.nodes.realtime import GRAPH_PRIORITIES
 from spiral_avoid.sim.encounters import EncounterConfig, generate_encounter
 
 DEFAULT_DURATION_S = 300.0
 QUICK_DURATION_S = 20.0
 DEFAULT_SEED = 5
-FULL_SCALE_N = 13.0
 LOOP_NODES = (
     ("quadrotor_sim", "/clock published"),
     ("vpc_controller", "VPC timer callback"),
@@ -180,52 +180,6 @@ class MavlinkTap:
         self.sock.close()
 
 
-# --- a witness of machine stalls ------------------------------------------------------------------
-
-
-class StallWitness:
-    """A thread that sleeps ``tick_s`` in a loop and records every wake-up later than ``threshold_s``.
-
-    It does nothing else, so a late wake-up is the machine's (the hypervisor, the kernel), not the
-    graph's: under ``SCHED_FIFO`` above every node (``realtime_priority``) nothing of the graph can
-    delay it. Recorded as ``(monotonic time the sleep began, how late it woke)``.
-    """
-
-    def __init__(self, *, tick_s: float = 0.002, threshold_s: float = 0.01, realtime_priority: int = 0) -> None:
-        self.tick_s, self.threshold_s = tick_s, threshold_s
-        self.realtime_priority = realtime_priority
-        self.stalls: list[tuple[float, float]] = []
-        self.above_the_graph = False
-        """Whether it got its ``SCHED_FIFO`` priority (otherwise the graph's load can delay it too)."""
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="stall-witness", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        if self.realtime_priority:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
-                self.above_the_graph = True
-            except OSError:
-                pass
-        last = time.monotonic()
-        while not self._stop.is_set():
-            time.sleep(self.tick_s)
-            now = time.monotonic()
-            late = now - last - self.tick_s
-            if late > self.threshold_s:
-                self.stalls.append((last, late))
-            last = now
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
-
-    def near(self, t: float, window_s: float) -> bool:
-        """True when a stall began within ``window_s`` before ``t`` (or during it)."""
-        return any(s <= t <= s + late + window_s for s, late in self.stalls)
-
-
 # --- the probe ----------------------------------------------------------------------------------------
 
 
@@ -319,15 +273,17 @@ def read_trace(path: Path, period_s: float) -> dict[int, float]:
     """A node's loop trace (``instant_s,wall_s`` CSV) as instant index -> wall time of its first serving."""
     out: dict[int, float] = {}
     try:
-        with path.open(encoding="utf-8", newline="") as f:
-            for row in csv.DictReader(f):
-                try:
-                    k = round(float(row["instant_s"]) / period_s)
-                    out.setdefault(k, float(row["wall_s"]))
-                except (KeyError, TypeError, ValueError):
-                    continue  # a line cut short by the node's shutdown
+        text = path.read_text(encoding="utf-8")
     except OSError:
-        pass
+        return out
+    if not text.endswith("\n"):  # the last line was cut short (the node stopped mid-write): drop it
+        text = text[: text.rfind("\n") + 1]
+    for row in csv.DictReader(text.splitlines()):
+        try:
+            k = round(float(row["instant_s"]) / period_s)
+            out.setdefault(k, float(row["wall_s"]))
+        except (KeyError, TypeError, ValueError):
+            continue
     return out
 
 
@@ -341,8 +297,8 @@ def period_jitter(
 
 
 def on_wire(thrust_n: float, yaw_rate: float) -> tuple[float, float]:
-    """A command as SET_ATTITUDE_TARGET carries it: (float32 of F / 13 N clamped to [0, 1], float32 yaw rate)."""
-    return float(np.float32(min(1.0, max(0.0, thrust_n / FULL_SCALE_N)))), float(np.float32(yaw_rate))
+    """A command as SET_ATTITUDE_TARGET carries it from a bridge with the default full scale (float32s)."""
+    return float(np.float32(thrust_to_normalized(thrust_n))), float(np.float32(yaw_rate))
 
 
 def same_on_wire(a: tuple[float, float], b: tuple[float, float]) -> bool:
@@ -420,9 +376,12 @@ def analyse(
         dev, missed = period_jitter(times, k0, k1, period / rate)
         res["jitter"][name] = summary_ms(dev)
         res["missed"][name] = missed
-        if witness is not None:
+        if witness is not None and k0 in clk_t:
+            def wall_of(k: int) -> float:  # when instant k was due: its /clock, or the schedule from k0's
+                return clk_t.get(k, clk_t[k0] + (k - k0) * period / rate)
+
             res["missed_near_stall"][name] = sum(
-                1 for k in missed_instants(times, k0, k1) if k in clk_t and witness.near(clk_t[k], STALL_WINDOW_S)
+                1 for k in missed_instants(times, k0, k1) if witness.near(wall_of(k), STALL_WINDOW_S)
             )
     if witness is not None and k0 in clk_t:
         w0, w1 = clk_t[k0], clk_t.get(k1, math.inf)
@@ -470,6 +429,9 @@ def print_report(res: Mapping[str, Any], out: Any) -> None:
         f"{os.cpu_count()} CPUs, load before {res['load_before']:.2f}",
         file=out,
     )
+    if res.get("status") != "finished":
+        print(f"  WARNING: the run did not finish ({res.get('status')}): the numbers below cover part of it",
+              file=out)
     if "instants" not in res:
         print("  no running phase: nothing measured (see the launch logs)", file=out)
         return
@@ -484,7 +446,8 @@ def print_report(res: Mapping[str, Any], out: Any) -> None:
     if ms_ is not None:
         near = res.get("missed_near_stall", {})
         who = "above every node" if ms_["witness_above_the_graph"] else "at normal priority"
-        print(f"  machine stalls (a sleep loop {who} woke > {ms_['threshold_ms']:g} ms late): {ms_['n']}, "
+        print(f"  machine stalls (sleep loops, one per CPU, {who}, woke > {ms_['threshold_ms']:g} ms late): "
+              f"{ms_['n']}, "
               f"max {ms_['max_ms']:.1f} ms; missed ticks within {1e3 * STALL_WINDOW_S:g} ms after one: "
               + ", ".join(f"{k} {v}" for k, v in near.items()), file=out)
     sim = res["sim"]
@@ -497,7 +460,12 @@ def print_report(res: Mapping[str, Any], out: Any) -> None:
     print(row("VPC solve (wall, in node)", res["vpc_solve"]), file=out)
     cpu = ", ".join(f"{k} {v:.1f}" for k, v in sorted(res["cpu_percent_of_one_core"].items(), key=lambda kv: -kv[1]))
     print(f"  CPU, % of one core: {cpu}", file=out)
-    print(f"  scheduling: {res['scheduling'].get('vpc_controller', '?')} (vpc_controller)", file=out)
+    sched = res["scheduling"]
+    print(f"  scheduling: {sched.get('vpc_controller', '?')} (vpc_controller)", file=out)
+    if res["mode"] == "realtime":
+        normal = sorted(n for n, s in sched.items() if not str(s).startswith("SCHED_FIFO"))
+        if normal:
+            print(f"  WARNING: not under SCHED_FIFO: {', '.join(f'{n} ({sched[n]})' for n in normal)}", file=out)
 
 
 def _finite_or_none(obj: Any) -> Any:
@@ -591,6 +559,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout.flush()
         results.append(res)
         status = status or code
+        if code in (130, 143):  # interrupted (SIGINT / SIGTERM): no further runs
+            break
     if args.json:
         print(json.dumps(_finite_or_none({"runs": results}), sort_keys=True, allow_nan=False))
     return status

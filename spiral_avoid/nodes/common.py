@@ -72,14 +72,7 @@ def declare_node_params(node: Node, section: str, *, extra: Mapping[str, ParamSp
         default = defaults.get(key)
         if default is None:
             raise NodeConfigError(f"{node.get_name()}: no default for parameter '{key}'")
-        try:
-            param = node.declare_parameter(key, default, descriptor(key, spec))
-        except ParameterException as exc:
-            raise NodeConfigError(f"{node.get_name()}: parameter '{key}': {exc}") from exc
-        try:
-            values[key] = validate_value(node.get_name(), key, param.value, spec)
-        except ParameterError as exc:
-            raise NodeConfigError(str(exc)) from exc
+        values[key] = declare_checked(node, key, default, spec)
     node.add_on_set_parameters_callback(_reject_read_only_changes(specs))
     return values
 
@@ -113,12 +106,19 @@ TIMING_TRACE_PARAM = "timing_trace_dir"
 TIMING_TRACE_SPEC = ParamSpec("str", doc="write the control loop's instants as <dir>/<node>.csv ('' = off)")
 
 
-def _declare_runtime_param(node: Node, key: str, default: Any, spec: ParamSpec) -> Any:
+def declare_checked(node: Node, key: str, default: Any, spec: ParamSpec) -> Any:
+    """Declare one parameter with its descriptor and return its validated value.
+
+    Raises :class:`NodeConfigError` naming the node and key (wrong type or range of an override).
+    """
     try:
         param = node.declare_parameter(key, default, descriptor(key, spec))
-        return validate_value(node.get_name(), key, param.value, spec)
-    except (ParameterException, ParameterError) as exc:
+    except ParameterException as exc:
         raise NodeConfigError(f"{node.get_name()}: parameter '{key}': {exc}") from exc
+    try:
+        return validate_value(node.get_name(), key, param.value, spec)
+    except ParameterError as exc:
+        raise NodeConfigError(str(exc)) from exc
 
 
 def schedule_node(node: Node) -> RealtimeResult:
@@ -128,8 +128,8 @@ def schedule_node(node: Node) -> RealtimeResult:
     ``/diagnostics`` (``scheduling``). ``timing_trace_dir``: the node's loop timing (if it times one)
     also writes its trace there. A value out of range raises :class:`NodeConfigError`.
     """
-    priority = int(_declare_runtime_param(node, realtime.PARAM, 0, realtime.SPEC))
-    trace_dir = str(_declare_runtime_param(node, TIMING_TRACE_PARAM, "", TIMING_TRACE_SPEC))
+    priority = int(declare_checked(node, realtime.PARAM, 0, realtime.SPEC))
+    trace_dir = str(declare_checked(node, TIMING_TRACE_PARAM, "", TIMING_TRACE_SPEC))
     health = getattr(node, "health", None)
     loop = getattr(health, "loop", None)
     if trace_dir and loop is not None:

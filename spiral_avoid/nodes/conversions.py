@@ -495,8 +495,6 @@ class NodeHealth:
             problems.append("new " + ", ".join(f"{k}={self.counters[k]}" for k in grown))
         values.extend(KeyValue(key=k, value=str(v)) for k, v in sorted(self.counters.items()))
         values.extend(KeyValue(key=k, value=v) for k, v in self._info.items())
-        if self.loop is not None:
-            values.extend(KeyValue(key=k, value=v) for k, v in self.loop.summary().items())
         st = DiagnosticStatus()
         st.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
         st.name = self.node.get_name()
@@ -508,9 +506,12 @@ class NodeHealth:
     def publish(self) -> None:
         """Publish one DiagnosticArray with this node's status."""
         try:
+            # The loop summary outside the lock: the loop's own thread (the sim's) takes it to count.
+            loop = {} if self.loop is None else self.loop.summary()
             with self._lock:
                 st = self.status()
                 self._reported = dict(self.counters)
+            st.values.extend(KeyValue(key=k, value=v) for k, v in loop.items())
             arr = DiagnosticArray()
             arr.header.stamp = self.node.get_clock().now().to_msg()
             arr.status = [st]

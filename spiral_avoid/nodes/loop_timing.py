@@ -127,12 +127,16 @@ class LoopTiming:
         ranks = [max(1, math.ceil(q * self.intervals / 100.0 - 1e-9)) for q in qs]  # nearest rank
         out: list[float | None] = [None] * len(qs)
         last_bin = min(N_BINS - 1, int(self.max_s / BIN_S))
+        todo = len(ranks)
         seen = 0
         for i in range(last_bin + 1):
             seen += self.counts[i]
             for j, rank in enumerate(ranks):
                 if out[j] is None and seen >= rank:  # the overflow bin's only bound is the max
                     out[j] = self.max_s if i == N_BINS - 1 else min((i + 1) * BIN_S, self.max_s)
+                    todo -= 1
+            if not todo:
+                break
         return [self.max_s if v is None else v for v in out]
 
     def summary(self) -> dict[str, str]:

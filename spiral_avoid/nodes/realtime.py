@@ -5,8 +5,8 @@ the default; 1..98 = ``SCHED_FIFO`` at that priority). :func:`apply_realtime_pri
 thread the process has (the executor's, the DDS middleware's, the simulator's pacing loop and the
 bridge's MAVLink receiver) and, by inheritance, every thread it starts later. A woken ``SCHED_FIFO``
 thread preempts normally scheduled work at once instead of waiting for its turn, which is what keeps
-the 40 Hz period's jitter in the sub-millisecond range on a loaded 2-core flight computer. The nodes
-do not use more CPU for it (each sleeps between messages), but while one runs, normally scheduled
+the 40 Hz period's jitter in the sub-millisecond range on a loaded 2-core flight computer. Each node
+still sleeps between messages (its CPU use barely changes), but while one runs, normally scheduled
 work on that core (a recorder, a ground-station link, other programs) and lower-priority nodes
 wait; the kernel's real-time throttling (``/proc/sys/kernel/sched_rt_runtime_us``) keeps 5 % of
 each core for normal work even if a node were stuck in a loop. On a refusal nothing is changed
@@ -67,10 +67,7 @@ class RealtimeResult:
 
 
 def _thread_ids() -> list[int]:
-    try:
-        return sorted(int(t) for t in os.listdir("/proc/self/task"))
-    except OSError:
-        return [0]  # no /proc: the calling thread only
+    return process_thread_ids() or [0]  # no /proc: the calling thread only
 
 
 def apply_realtime_priority(priority: int) -> RealtimeResult:
@@ -126,13 +123,8 @@ def _rtprio_limit() -> str:
         return "unknown"
 
 
-def thread_policy(tid: int) -> tuple[int, int]:
-    """(policy, priority) of thread ``tid`` of this process (for tests and diagnostics)."""
-    return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
-
-
-def process_thread_ids(pid: int) -> list[int]:
-    """Thread ids of process ``pid`` (empty when it is gone)."""
+def process_thread_ids(pid: int | str = "self") -> list[int]:
+    """Thread ids of process ``pid`` (default: this one; empty when it is gone or there is no /proc)."""
     try:
         return sorted(int(t) for t in os.listdir(Path("/proc") / str(pid) / "task"))
     except OSError:
