@@ -31,7 +31,7 @@ from spiral_avoid.mavlink.codec import (
     MAV_TYPE_QUADROTOR,
 )
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.quadrotor_sim import QuadrotorSimNode
+from spiral_avoid.nodes.quadrotor_sim import QuadrotorSimNode, clock_due_after_data
 from spiral_avoid.sim.camera import CameraConfig, SphericalCamera
 from spiral_avoid.sim.closed_loop import fly
 from spiral_avoid.sim.encounters import EncounterConfig, camera_rng, generate_encounter, plant_rng
@@ -352,3 +352,20 @@ def test_exits_cleanly_on_sigint() -> None:
         ),
     )
     assert code == 0, out
+
+
+@pytest.mark.parametrize(
+    ("step_at", "data_out_at", "due", "held"),
+    [
+        (10.000, 10.001, 10.010, False),  # 1 ms of work: the clock stays on the schedule
+        (10.000, 10.004, 10.010, False),  # 4 ms of work: still on the schedule, not 10 ms after the work
+        (10.000, 10.005, 10.010, False),  # exactly half the delay left: on the schedule
+        (10.000, 10.008, 10.013, True),  # the data went out late: held to half the delay after it
+        (10.000, 10.030, 10.035, True),  # a step that started a period late
+    ],
+)
+def test_clock_follows_the_wall_schedule_but_never_overtakes_the_data(
+    step_at: float, data_out_at: float, due: float, held: bool
+) -> None:
+    got, was_held = clock_due_after_data(step_at, data_out_at, 0.010)
+    assert got == pytest.approx(due, abs=1e-12) and was_held is held

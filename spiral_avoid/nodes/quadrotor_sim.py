@@ -177,6 +177,19 @@ LOCAL_PARAMS: dict[str, tuple[ParamSpec, Any]] = {
 }
 
 
+def clock_due_after_data(step_at: float, data_out_at: float, clock_delay_s: float) -> tuple[float, bool]:
+    """Wall time (s) to publish an instant's ``/clock``, and whether it was held back for its data.
+
+    On the wall schedule, ``step_at + clock_delay_s``, not after the step's work: how long the
+    publishing took must not move the instant every sim-time timer of the graph fires at. But never
+    less than half the delay after the data went out (``data_out_at``; a step that started late), so
+    the telemetry and the frame of ``t_k`` still reach the nodes before ``/clock = t_k``.
+    """
+    due = step_at + clock_delay_s
+    earliest = data_out_at + 0.5 * clock_delay_s
+    return (earliest, True) if earliest > due + 1e-9 else (due, False)  # 1 ns: rounding is not lateness
+
+
 class SimVehicle:
     """The plant as the MAVLink server's :class:`~spiral_avoid.mavlink.sitl.VehicleLike`.
 
@@ -503,13 +516,8 @@ class QuadrotorSimNode(Node):
                 self._publish_instant()
                 if self.steps and self.k_enc >= self.steps:
                     self._finish()
-            # On the wall schedule, not after this step's work: how long the publishing took must not
-            # move the instant every sim-time timer of the graph fires at. But never less than half
-            # the delay after the data (a late step), so the data of t_k still arrives first.
-            clock_due = step_at + clock_delay
-            earliest = time.monotonic() + 0.5 * clock_delay
-            if earliest > clock_due:
-                clock_due = earliest
+            clock_due, held = clock_due_after_data(step_at, time.monotonic(), clock_delay)
+            if held:
                 self.health.count("clock_held_for_data")
             if self.k % max(1, round(0.25 / self.period_s)) == 0:
                 self._update_health()
