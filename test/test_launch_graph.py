@@ -52,6 +52,7 @@ import pytest
 
 from spiral_avoid.campaign.encounter_run import EncounterRunner
 from spiral_avoid.core.params import load_params
+from spiral_avoid.nodes.realtime import GRAPH_PRIORITIES
 from spiral_avoid.sim.encounters import EncounterConfig, generate_encounter
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,11 +120,22 @@ def in_process_reference() -> Any:
     return enc, ref
 
 
-def test_the_graph_flies_the_encounter_like_the_in_process_loop(tmp_path: Path) -> None:
+def _can_use_fifo() -> bool:
+    code = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+@pytest.mark.parametrize(
+    "realtime",
+    [False, pytest.param(True, marks=pytest.mark.skipif(not _can_use_fifo(), reason="SCHED_FIFO not permitted"))],
+    ids=["normal-scheduling", "realtime"],
+)
+def test_the_graph_flies_the_encounter_like_the_in_process_loop(tmp_path: Path, realtime: bool) -> None:
     enc, ref = in_process_reference()
     assert ref.outcome == "successful", ref
     proc = subprocess.run(
         launcher(
+            *(["--realtime"] if realtime else []),
             "--encounter",
             KIND,
             "--seed",
@@ -166,14 +178,19 @@ def test_the_graph_flies_the_encounter_like_the_in_process_loop(tmp_path: Path) 
     assert abs(rec["min_range_m"] - ref.min_range_m) < MIN_RANGE_TOL_M, (rec["min_range_m"], ref.min_range_m, context)
     assert abs(rec["k_s_s"] - ref.k_s_s) < K_S_TOL_S, (rec["k_s_s"], ref.k_s_s, context)
     # Each 40 Hz loop reported its own timing (over its life: the encounter's instants and more),
-    # and without --realtime every node ran under normal scheduling.
+    # and every node ran under the scheduling asked for.
     steps = round(rec["duration_s"] / 0.025)
     assert set(rec["loop_timing"]) == {"quadrotor_sim", "vpc_controller", "resolution_supervisor", "mavlink_bridge"}
     for node, lt in rec["loop_timing"].items():
         assert int(lt["loop_intervals"]) >= steps - 40 * RATE, (node, lt)  # reports come once a wall second
         assert float(lt["loop_jitter_p50_ms"]) <= float(lt["loop_jitter_p99_ms"]) <= float(lt["loop_jitter_max_ms"])
-    assert rec["realtime"] is False
-    assert set(rec["nodes_scheduling"].values()) == {"normal scheduling"}, rec["nodes_scheduling"]
+    assert rec["realtime"] is realtime
+    if realtime:
+        assert {n: s.split(" (")[0] for n, s in rec["nodes_scheduling"].items()} == {
+            n: f"SCHED_FIFO priority {p}" for n, p in GRAPH_PRIORITIES.items()
+        }, rec["nodes_scheduling"]
+    else:
+        assert set(rec["nodes_scheduling"].values()) == {"normal scheduling"}, rec["nodes_scheduling"]
 
 
 class Launch:
