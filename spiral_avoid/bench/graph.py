@@ -45,6 +45,7 @@ import json
 import math
 import os
 import select
+import shutil
 import socket
 import statistics
 import struct
@@ -479,7 +480,9 @@ def _finite_or_none(obj: Any) -> Any:
     return obj
 
 
-def bench_once(realtime: bool, duration: float, rate: float, seed: int) -> tuple[int, dict[str, Any]]:
+def bench_once(
+    realtime: bool, duration: float, rate: float, seed: int, *, keep_traces: bool = False
+) -> tuple[int, dict[str, Any]]:
     """One launch of the graph with the tap and the probe; (launch exit status, results)."""
     params = load_params()
     period = float(params["resolution_supervisor"]["control_period_s"])
@@ -526,9 +529,11 @@ def bench_once(realtime: bool, duration: float, rate: float, seed: int) -> tuple
             "cpus": os.cpu_count(),
             "median_vpc_solve_ms": 1e3 * statistics.median(mon.solve_times) if mon.solve_times else None,
             "log_dir": rec.get("log_dir"),
-            "trace_dir": str(trace_dir),
+            "trace_dir": str(trace_dir) if keep_traces else None,
         }
     )
+    if not keep_traces:
+        shutil.rmtree(trace_dir, ignore_errors=True)
     return code, res
 
 
@@ -545,6 +550,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="normal scheduling (the baseline), the launcher's --realtime, or both in this order (default)",
     )
     ap.add_argument("--json", action="store_true", help="also print the results as one JSON line")
+    ap.add_argument("--keep-traces", action="store_true", help="keep the nodes' loop traces (path in the JSON)")
     args = ap.parse_args(argv)
     duration = args.duration if args.duration is not None else (QUICK_DURATION_S if args.quick else DEFAULT_DURATION_S)
     if not (duration > 0.0 and args.rate > 0.0):
@@ -554,7 +560,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     results: list[dict[str, Any]] = []
     status = 0
     for realtime in modes:
-        code, res = bench_once(realtime, duration, args.rate, args.seed)
+        code, res = bench_once(realtime, duration, args.rate, args.seed, keep_traces=args.keep_traces)
         print_report(res, sys.stdout)
         sys.stdout.flush()
         results.append(res)
