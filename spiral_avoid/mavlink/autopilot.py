@@ -45,6 +45,7 @@ from spiral_avoid.mavlink.codec import (
     MAV_STATE_CRITICAL,
     MAV_STATE_STANDBY,
     PX4_MODES,
+    CommandAck,
     CommandLong,
     px4_mode_name,
     split_px4_custom_mode,
@@ -56,16 +57,8 @@ OFFBOARD_LOST_TEXT: Final[str] = "Offboard signal lost, failsafe: Hold"
 OFFBOARD_REJECTED_TEXT: Final[str] = "Offboard rejected: no setpoint stream >2Hz for 1s"
 
 
-@dataclass(frozen=True, slots=True)
-class AckFields:
-    """The fields of the COMMAND_ACK to send back."""
-
-    command: int
-    result: int
-    progress: int = 0
-    result_param2: int = 0
-    target_system: int = 0
-    target_component: int = 0
+AckFields = CommandAck
+"""The COMMAND_ACK to send back: the codec's decoded form, so sent and received acks are one type."""
 
 
 @dataclass(frozen=True, slots=True)

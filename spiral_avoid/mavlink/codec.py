@@ -361,32 +361,33 @@ def decode_heartbeat(msg: MavMessage) -> Heartbeat | DecodeError:
     )
 
 
-def decode_attitude(msg: MavMessage) -> Attitude | DecodeError:
-    err = _type_is(msg, "ATTITUDE")
+def _decode_stamped_floats(
+    msg: MavMessage, msg_type: str, names: tuple[str, ...], what: str
+) -> tuple[int, tuple[float, ...]] | DecodeError:
+    """``time_boot_ms`` and the finite float fields ``names`` of a ``msg_type`` message, or why not."""
+    err = _type_is(msg, msg_type)
     if err is not None:
         return err
     try:
-        values = tuple(float(getattr(msg, f)) for f in ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"))
+        values = tuple(float(getattr(msg, f)) for f in names)
         time_boot_ms = int(msg.time_boot_ms)
     except (AttributeError, TypeError, ValueError) as exc:
-        return DecodeError("ATTITUDE", f"malformed fields: {exc}")
+        return DecodeError(msg_type, f"malformed fields: {exc}")
     if not _finite(*values):
-        return DecodeError("ATTITUDE", "non-finite attitude")
-    return Attitude(time_boot_ms, *values)
+        return DecodeError(msg_type, f"non-finite {what}")
+    return time_boot_ms, values
+
+
+def decode_attitude(msg: MavMessage) -> Attitude | DecodeError:
+    got = _decode_stamped_floats(
+        msg, "ATTITUDE", ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"), "attitude"
+    )
+    return got if isinstance(got, DecodeError) else Attitude(got[0], *got[1])
 
 
 def decode_local_position_ned(msg: MavMessage) -> LocalPosition | DecodeError:
-    err = _type_is(msg, "LOCAL_POSITION_NED")
-    if err is not None:
-        return err
-    try:
-        values = tuple(float(getattr(msg, f)) for f in ("x", "y", "z", "vx", "vy", "vz"))
-        time_boot_ms = int(msg.time_boot_ms)
-    except (AttributeError, TypeError, ValueError) as exc:
-        return DecodeError("LOCAL_POSITION_NED", f"malformed fields: {exc}")
-    if not _finite(*values):
-        return DecodeError("LOCAL_POSITION_NED", "non-finite local position")
-    return LocalPosition(time_boot_ms, *values)
+    got = _decode_stamped_floats(msg, "LOCAL_POSITION_NED", ("x", "y", "z", "vx", "vy", "vz"), "local position")
+    return got if isinstance(got, DecodeError) else LocalPosition(got[0], *got[1])
 
 
 def decode_command_long(msg: MavMessage) -> CommandLong | DecodeError:

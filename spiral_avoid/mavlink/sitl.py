@@ -29,7 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from spiral_avoid.mavlink.autopilot import AutopilotEvent, OffboardAutopilot
+from spiral_avoid.mavlink.autopilot import AckFields, AutopilotEvent, OffboardAutopilot
 from spiral_avoid.mavlink.codec import (
     DEFAULT_THRUST_FULL_SCALE_N,
     MAV_AUTOPILOT_PX4,
@@ -249,11 +249,7 @@ class SitlMavlinkServer:
             if ack is None:
                 self.stats.not_for_us += 1
             else:
-                self._broadcast(
-                    self._encoder.command_ack(
-                        ack.command, ack.result, target_system=ack.target_system, target_component=ack.target_component
-                    )
-                )
+                self._send_ack(ack)
         elif isinstance(decoded, SetMode):
             self.stats.commands += 1
             ack = self.autopilot.on_set_mode(
@@ -266,11 +262,7 @@ class SitlMavlinkServer:
             if ack is None:
                 self.stats.not_for_us += 1
             else:
-                self._broadcast(
-                    self._encoder.command_ack(
-                        ack.command, ack.result, target_system=ack.target_system, target_component=ack.target_component
-                    )
-                )
+                self._send_ack(ack)
         # HEARTBEATs and anything else from the clients need no answer.
 
     def _drive_vehicle(self, now: float) -> None:
@@ -279,6 +271,14 @@ class SitlMavlinkServer:
             self.vehicle.apply_setpoint(None, None)
         else:
             self.vehicle.apply_setpoint(setpoint[0], setpoint[1])
+
+    def _send_ack(self, ack: AckFields) -> None:
+        """COMMAND_ACK to every client, addressed to the one that asked."""
+        self._broadcast(
+            self._encoder.command_ack(
+                ack.command, ack.result, target_system=ack.target_system, target_component=ack.target_component
+            )
+        )
 
     def _send_streams(self, now: float) -> None:
         fields = self.autopilot.heartbeat_fields()
