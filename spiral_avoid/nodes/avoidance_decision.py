@@ -32,12 +32,12 @@ from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.decision import Decision, DecisionConfig, decide
 from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.params import ParamSpec
+from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import declare_node_params, run_node
 from spiral_avoid.nodes.conversions import (
     DIAGNOSTICS_PERIOD_SPEC,
     AttitudeBuffer,
-    FeatureSample,
     InputSpec,
     NodeHealth,
     age_ok,
@@ -167,7 +167,7 @@ class AvoidanceDecisionNode(Node):
             return
         self._decide(f, wrap(att.yaw))
 
-    def _decide(self, f: FeatureSample, psi_kd: float) -> None:
+    def _decide(self, f: FeatureEstimate, psi_kd: float) -> None:
         overtaking = bool(self.get_parameter("overtaking").value)
         try:
             d = decide(

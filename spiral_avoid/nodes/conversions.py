@@ -194,24 +194,6 @@ def _check_names(msg: JointState, names: Sequence[str], what: str) -> None:
         raise InvalidInputError(f"{what}: {len(msg.name)} names but {len(msg.position)} positions")
 
 
-@dataclass(frozen=True)
-class FeatureSample:
-    """FEATURES: stamp (s), features (rad), controller rates (rad/s), rate-filter readiness and frame
-    count, the decision filter's rates (rad/s; the controller rates when the message has none) and
-    its rate std (rad/s, NaN when absent)."""
-
-    t: float
-    sigma: float
-    gamma: float
-    sigma_dot: float
-    gamma_dot: float
-    ready: bool
-    frames: int
-    decision_sigma_dot: float
-    decision_gamma_dot: float
-    rate_std: float
-
-
 def features_msg(
     t: float,
     sigma: float,
@@ -248,8 +230,13 @@ def features_msg_from_estimate(est: FeatureEstimate) -> JointState:
     )
 
 
-def parse_features(msg: JointState) -> FeatureSample:
-    """FEATURES -> :class:`FeatureSample`; raises :class:`InvalidInputError` when malformed or non-finite."""
+def parse_features(msg: JointState) -> FeatureEstimate:
+    """FEATURES -> the :class:`~spiral_avoid.core.rates.FeatureEstimate` it carries: stamp (s), features
+    (rad), controller rates (rad/s), readiness and frame count, the decision filter's rates (rad/s;
+    the controller rates when the message has none) and its rate std (rad/s, NaN when absent).
+
+    Raises :class:`InvalidInputError` when malformed or non-finite.
+    """
     _check_names(msg, topics.FEATURE_NAMES, "features")
     if len(msg.velocity) != 2 or len(msg.effort) < 1:
         raise InvalidInputError("features: need 2 velocities and effort[0] (ready flag)")
@@ -261,7 +248,7 @@ def parse_features(msg: JointState) -> FeatureSample:
     frames = int(effort[1]) if len(effort) > 1 else 0
     d_sigma_dot, d_gamma_dot = (effort[2], effort[3]) if len(effort) > 3 else (sigma_dot, gamma_dot)
     rate_std = effort[4] if len(effort) > 4 and effort[4] >= 0.0 else math.nan
-    return FeatureSample(
+    return FeatureEstimate(
         stamp_to_s(msg.header.stamp),
         sigma,
         wrap(gamma),

@@ -55,6 +55,7 @@ from std_msgs.msg import Float64
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.params import ParamSpec
+from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.vpc import SphericalVPC, VPCResult
 from spiral_avoid.core.vpc_model import VPCConfig, paper_cost
 from spiral_avoid.nodes import topics
@@ -63,7 +64,6 @@ from spiral_avoid.nodes.conversions import (
     DIAGNOSTICS_PERIOD_SPEC,
     FALLBACK_FRAME,
     Attitude,
-    FeatureSample,
     InputSpec,
     NodeHealth,
     Reference,
@@ -83,7 +83,7 @@ NODE_NAME = "vpc_controller"
 SOLVE_TIME_WINDOW = 400  # solves kept for the min/median/max in /diagnostics (10 s at 40 Hz)
 
 
-def predict_features(f: FeatureSample, t: float) -> tuple[float, float]:
+def predict_features(f: FeatureEstimate, t: float) -> tuple[float, float]:
     """Features of ``f`` extrapolated with their rates to time ``t`` (s): (sigma in [0, pi], gamma wrapped)."""
     dt = max(0.0, t - f.t)
     sigma = min(math.pi, max(0.0, f.sigma + f.sigma_dot * dt))
@@ -119,7 +119,7 @@ class VPCControllerNode(Node):
         self.names = vpc_output_names(self.cfg.horizon)
         # Latest inputs; written by the input group, read by the control group (whole-object swaps).
         self.reference: Reference | None = None
-        self.features: FeatureSample | None = None
+        self.features: FeatureEstimate | None = None
         self.attitude: Attitude | None = None
         self.velocity: tuple[float, float] | None = None
         self._used_reference: Reference | None = None  # the reference the warm start belongs to
