@@ -187,7 +187,7 @@ class MavlinkTap:
 class BenchMonitor(Monitor):
     """The launcher's monitor plus a probe of the VPC's output content and solve times (no timing)."""
 
-    def __init__(self) -> None:
+    def __init__(self, period_s: float) -> None:
         super().__init__(node_name="spiral_avoid_bench_probe")
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64
@@ -197,11 +197,10 @@ class BenchMonitor(Monitor):
         self.vpc: dict[int, tuple[float, float, bool]] = {}
         """instant index -> (thrust N, yaw rate rad/s, is a fallback)"""
         self.solve_times: list[float] = []
-        period = float(load_params()["resolution_supervisor"]["control_period_s"])
 
         def on_vpc(m: Any) -> None:
             stamp = float(m.header.stamp.sec) + 1e-9 * float(m.header.stamp.nanosec)
-            self.vpc[round(stamp / period)] = (float(m.position[0]), float(m.position[1]), m.header.frame_id != "")
+            self.vpc[round(stamp / period_s)] = (float(m.position[0]), float(m.position[1]), m.header.frame_id != "")
 
         def on_solve(m: Any) -> None:
             self.solve_times.append(float(m.data))
@@ -497,7 +496,7 @@ def bench_once(
     load_before = os.getloadavg()[0]
 
     def factory() -> BenchMonitor:
-        holder["mon"] = BenchMonitor()
+        holder["mon"] = BenchMonitor(period)
         return holder["mon"]
 
     cfg = GraphConfig(
