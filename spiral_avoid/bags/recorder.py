@@ -46,6 +46,7 @@ from typing import Any
 from spiral_avoid.bags.contract import BY_NAME, qos_from_profile
 from spiral_avoid.bags.schemas import SchemaError, msg_class, normalize_type
 from spiral_avoid.bags.writer import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD_S, BagWriteError, BagWriter, QosDict
+from spiral_avoid.nodes.common import SHUTDOWN_AFTER_SIGNAL_S, shutdown_follows
 
 NODE_NAME = "recorder"
 SUB_DEPTH = 100
@@ -263,7 +264,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             except (KeyboardInterrupt, ExternalShutdownException, BagWriteError):
                 raise
             except Exception:
-                if ok():
+                if not shutdown_follows(SHUTDOWN_AFTER_SIGNAL_S):
                     raise
                 break  # the shutdown race of a signal during take_message (see nodes.common.run_node)
             if deadline is not None and time.monotonic() >= deadline:

@@ -12,11 +12,13 @@ from __future__ import annotations
 import gc
 import math
 import sys
+import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import rclpy
+import rclpy.context
 import rclpy.utilities
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterException
@@ -161,6 +163,21 @@ goes straight into the 40 Hz period's jitter.
 """
 
 
+SHUTDOWN_AFTER_SIGNAL_S = 1.0
+"""How long (s) an exception out of ``spin`` may precede the context's shutdown and still count as
+the stop a signal asked for (rclpy shuts down from a thread of its own, after the signal)."""
+
+
+def shutdown_follows(within_s: float, context: rclpy.context.Context | None = None) -> bool:
+    """Whether ``context`` (default: rclpy's default context) is, or within ``within_s`` seconds becomes, shut down."""
+    deadline = time.monotonic() + within_s
+    while rclpy.utilities.ok(context=context):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: list[str] | None = None) -> int:
     """Jazzy-style ``main``: init, spin, clean shutdown on Ctrl-C or external shutdown.
 
@@ -192,10 +209,11 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
         except (KeyboardInterrupt, ExternalShutdownException):
             raise
         except Exception:
-            # A SIGINT/SIGTERM shuts the context down while the executor may be taking a message; under
-            # load rclpy then raises from take_message (e.g. a pybind11 RuntimeError) instead of
-            # ExternalShutdownException. Once shutdown was requested that is the requested stop, not a crash.
-            if rclpy.utilities.ok():
+            # A SIGINT/SIGTERM that lands while rclpy converts a message it takes raises KeyboardInterrupt
+            # inside the conversion, which pybind11 turns into a RuntimeError ("Unable to convert call
+            # argument ..."); rclpy shuts the context down from its own signal thread a moment later.
+            # That is the requested stop, not a crash; any other exception still is one.
+            if not shutdown_follows(SHUTDOWN_AFTER_SIGNAL_S):
                 raise
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
