@@ -3,17 +3,19 @@
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Vector3Stamped
 from node_harness import Harness, counter, sim_time_overrides, stamp_s, start_and_interrupt
 from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
 
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.conversions import euler_from_quaternion, quaternion_from_euler
+from spiral_avoid.nodes.conversions import euler_from_quaternion, quaternion_from_euler, time_msg
 from spiral_avoid.nodes.feature_ingest import FeatureIngestNode
 
 NAME = "feature_ingest"
@@ -174,3 +176,27 @@ def test_executable_starts_and_stops_on_sigint() -> None:
     rc, out = start_and_interrupt("spiral_avoid.nodes.feature_ingest", NAME)
     assert rc == 0, out
     assert "Traceback" not in out
+
+
+def test_a_bearing_is_paired_with_the_attitude_of_its_instant_still_queued_behind_it(rig: Rig) -> None:
+    """A node that fell behind may run a frame's callback before the attitude of the same stamp, sent
+    first, was taken: the frame takes the queued attitudes before it pairs (otherwise it would use the
+    sample 20 ms older, within ``attitude_max_age_s``, and de-rotate with the wrong roll)."""
+    h, node, feats, _ = rig
+    sigma0, gamma0, t = 1.2, 0.8, 30.0
+    # the object still at (sigma0, gamma0), the body level 20 ms before the frame
+    send_frame(h, node, t - 0.02, camera_bearing(sigma0, gamma0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0)
+    assert h.spin_until(lambda: len(feats) >= 1)
+    h.set_time(t, wait_for=[node])
+    roll, pitch = 0.35, -0.25
+    h.publish_attitude(t, roll, pitch, 0.0)  # queued: the executor is not spun until the frame is in
+    p = camera_bearing(sigma0, gamma0, roll, pitch, 0.0)
+    msg = Vector3Stamped()
+    msg.header.stamp = time_msg(t)
+    msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in p)
+    time.sleep(0.2)  # the attitude reaches the node's reader queue
+    node.on_bearing(msg)  # the frame's callback runs first
+    assert h.spin_until(lambda: len(feats) >= 2)
+    assert stamp_s(feats[-1].header.stamp) == pytest.approx(t, abs=1e-9)
+    assert feats[-1].position[0] == pytest.approx(sigma0, abs=1e-6)
+    assert feats[-1].position[1] == pytest.approx(gamma0, abs=1e-6)

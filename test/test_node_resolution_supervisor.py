@@ -234,6 +234,36 @@ def test_while_avoiding_a_step_waits_for_the_vpc_output_of_the_same_step() -> No
         assert [m.data for m in rig.modes] == ["regular", "avoiding"]
 
 
+def test_a_supervisor_that_fell_behind_flies_each_step_with_the_vpc_output_of_that_step() -> None:
+    """The VPC's outputs of k and k + 1 (and the inputs of both) have arrived when the tick of k runs: the
+    setpoint of k is the VPC command of k, at once, not the newest output."""
+    with Harness() as h:
+        rig = Rig(h, vpc_output_wait_s=0.2)
+        node = rig.node
+        k_d = 500
+        h.set_time((k_d - 1) * T_S, wait_for=[node])
+        h.publish_reference(k_d * T_S, 1.0, -math.pi / 2, PSI_KD)
+        assert h.spin_until(lambda: node.reference is not None)
+        sp = rig.tick(k_d, j_s=0.5)
+        assert sp.header.frame_id == "vpc"
+        commands = {k_d + 1: (6.2, 0.05), k_d + 2: (6.9, -0.05)}
+        for k, (thrust, yaw_rate) in commands.items():
+            h.publish_velocity(k * T_S, z_dot=0.0)
+            h.publish_attitude(k * T_S, yaw=PSI_KD)
+            msg = joint_state(k * T_S, rig.names, [thrust, yaw_rate, 0.5, *([PSI_KD] * 11)])
+            h.publisher(topics.VPC_OUTPUT, JointState).publish(msg)
+        assert h.spin_until(lambda: node.vpc_output is not None and node.vpc_output.t == pytest.approx((k_d + 2) * T_S))
+        for k, command in commands.items():
+            t0 = time.monotonic()
+            h.set_time(k * T_S, wait_for=[node])
+            assert h.spin_until(lambda k=k: any(stamp_s(m.header.stamp) == pytest.approx(k * T_S)
+                                                for m in rig.setpoints))
+            assert time.monotonic() - t0 < 0.2  # its output was there: no wait
+            sp = next(m for m in rig.setpoints if stamp_s(m.header.stamp) == pytest.approx(k * T_S))
+            assert sp.header.frame_id == "vpc"
+            assert list(sp.position) == pytest.approx(command, abs=1e-12), k
+
+
 def test_executable_starts_and_stops_on_sigint() -> None:
     rc, out = start_and_interrupt("spiral_avoid.nodes.resolution_supervisor", "resolution_supervisor")
     assert rc == 0, out

@@ -2,7 +2,8 @@
 
 Subscribes ``/camera/bearing`` (``geometry_msgs/Vector3Stamped``, bearing in the camera frame, any
 non-zero length) and ``/vehicle/attitude`` (``sensor_msgs/Imu``, orientation of body FRD w.r.t.
-NED). Each bearing is paired with the attitude sample nearest its stamp (rejected when none lies
+NED). Each bearing is paired, after the attitude messages already queued have been taken (see
+:mod:`.input_history`), with the attitude sample nearest its stamp (rejected when none lies
 within ``attitude_max_age_s``), expressed in the body frame through the camera mount, levelled
 with roll and pitch (eq. 19, :func:`~spiral_avoid.core.geometry.derotate_bearing`) and fused by the
 feature-rate filter at the bearing's stamp (:class:`~spiral_avoid.core.rates.FeatureRateFilter`).
@@ -53,6 +54,7 @@ from spiral_avoid.nodes.conversions import (
     now_s,
     parse_attitude,
 )
+from spiral_avoid.nodes.input_history import take_pending
 
 NODE_NAME = "feature_ingest"
 
@@ -104,7 +106,9 @@ class FeatureIngestNode(Node):
             period_s=float(local["diagnostics_period_s"]),
         )
         self.pub = self.create_publisher(JointState, topics.FEATURES.name, topics.qos_for(topics.FEATURES))
-        self.create_subscription(Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE))
+        self.attitude_sub = self.create_subscription(
+            Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE)
+        )
         self.create_subscription(
             Vector3Stamped, topics.CAMERA_BEARING.name, self.on_bearing, topics.qos_for(topics.CAMERA_BEARING)
         )
@@ -133,6 +137,7 @@ class FeatureIngestNode(Node):
         if not age_ok(now, t, self.bearing_max_age_s, max_ahead_s=self.max_ahead_s):
             self.health.reject("stale_bearing", f"bearing stamp {t:.3f} s vs node time {now:.3f} s")
             return
+        take_pending((self.attitude_sub,))  # the attitude of this instant may be queued behind the bearing
         try:
             att = self.attitudes.nearest(t, self.attitude_max_age_s)
         except InvalidInputError as exc:

@@ -6,7 +6,9 @@ Subscribes ``/avoidance/reference`` (latched ``JointState``; its stamp is the ti
 (``JointState`` [F, Omega, J_s*, psi_0..psi_N]) and ``/vehicle/velocity`` (``TwistStamped``,
 NED, ``twist.linear.z`` = z_dot down positive, for regular control). A timer of period
 ``control_period_s`` on the node clock steps :class:`~spiral_avoid.core.supervisor.ResolutionSupervisor`
-at ``k = round(now / T_s)``: with the latest VPC output when it is fresh (stamp within
+at ``k = round(now / T_s)`` (after running the callbacks of the input messages already queued,
+with the velocity and heading stamped at or before ``t_k``, see :mod:`.input_history`): with the
+latest VPC output when it is fresh (stamp within
 ``vpc_output_max_age_s`` of ``t_k``) and not marked ``"fallback"``, otherwise without it, in which
 case the core falls back to regular control for that step (mode kept).
 
@@ -71,6 +73,7 @@ from spiral_avoid.nodes.conversions import (
     parse_velocity,
     parse_vpc_output,
 )
+from spiral_avoid.nodes.input_history import StampedHistory, take_pending
 
 NODE_NAME = "resolution_supervisor"
 VPC_KEYS = ("q_weights", "thrust_min_n", "thrust_max_n", "yaw_rate_cmd_max_radps")
@@ -134,9 +137,9 @@ class ResolutionSupervisorNode(Node):
         self.supervisor = ResolutionSupervisor(self.cfg, dt=self.period_s)
         self.reference: Reference | None = None
         self.k_d: int | None = None  # from the reference; the supervisor is told at the first tick k >= k_d
-        self.vpc_output: VPCOutput | None = None
-        self.velocity: tuple[float, float] | None = None
-        self.attitude: Attitude | None = None
+        self.vpc_output_history: StampedHistory[VPCOutput] = StampedHistory()
+        self.velocity_history: StampedHistory[tuple[float, float]] = StampedHistory()
+        self.attitude_history: StampedHistory[Attitude] = StampedHistory()
         self.last_output: SupervisorOutput | None = None
         self.last_source = ""
         self._published_mode: Mode | None = None
@@ -156,12 +159,18 @@ class ResolutionSupervisorNode(Node):
         self.setpoint_pub = self.create_publisher(JointState, topics.SETPOINT.name, topics.qos_for(topics.SETPOINT))
         self.j_psi_pub = self.create_publisher(Float64, topics.J_PSI.name, topics.qos_for(topics.J_PSI))
         self.mode_pub = self.create_publisher(String, topics.MODE.name, topics.qos_for(topics.MODE))
-        self.create_subscription(JointState, topics.REFERENCE.name, self.on_reference, topics.qos_for(topics.REFERENCE))
-        self.create_subscription(
-            JointState, topics.VPC_OUTPUT.name, self.on_vpc_output, topics.qos_for(topics.VPC_OUTPUT)
+        self.input_subscriptions = (
+            self.create_subscription(
+                JointState, topics.REFERENCE.name, self.on_reference, topics.qos_for(topics.REFERENCE)
+            ),
+            self.create_subscription(
+                JointState, topics.VPC_OUTPUT.name, self.on_vpc_output, topics.qos_for(topics.VPC_OUTPUT)
+            ),
+            self.create_subscription(
+                TwistStamped, topics.VELOCITY.name, self.on_velocity, topics.qos_for(topics.VELOCITY)
+            ),
+            self.create_subscription(Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE)),
         )
-        self.create_subscription(TwistStamped, topics.VELOCITY.name, self.on_velocity, topics.qos_for(topics.VELOCITY))
-        self.create_subscription(Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE))
         self._publish_mode(self.supervisor.mode)
         self.timer = self.create_timer(self.period_s, self.on_tick)
         self.loop_timing = self.health.time_loop(self.period_s)
@@ -195,22 +204,37 @@ class ResolutionSupervisorNode(Node):
         out = self.health.accept("vpc_output", parse_vpc_output, msg, lambda v: v.t)
         if out is None:
             return
-        self.vpc_output = out
+        self.vpc_output_history.add(out.t, out)
         pending = self._pending
-        if pending is not None and round(self.vpc_output.t / self.period_s) == pending.k:
+        if pending is not None and round(out.t / self.period_s) == pending.k:
             self._run_pending()
 
     def on_attitude(self, msg: Imu) -> None:
         """Store the latest attitude (heading for regular control's heading hold)."""
         a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
         if a is not None:
-            self.attitude = a
+            self.attitude_history.add(a.t, a)
 
     def on_velocity(self, msg: TwistStamped) -> None:
         """Store the latest vertical speed."""
         v = self.health.accept("velocity", parse_velocity, msg, lambda v: v[0])
         if v is not None:
-            self.velocity = v
+            self.velocity_history.add(v[0], v)
+
+    @property
+    def vpc_output(self) -> VPCOutput | None:
+        """The newest VPC output received."""
+        return self.vpc_output_history.latest()
+
+    @property
+    def attitude(self) -> Attitude | None:
+        """The newest attitude received."""
+        return self.attitude_history.latest()
+
+    @property
+    def velocity(self) -> tuple[float, float] | None:
+        """The newest (stamp, z_dot) received."""
+        return self.velocity_history.latest()
 
     # --- supervision -----------------------------------------------------------------------------
 
@@ -244,23 +268,24 @@ class ResolutionSupervisorNode(Node):
         if self._pending is not None:  # the previous step is still waiting: it cannot wait any longer
             self.health.count("vpc_output_waits_expired")
             self._run_pending()
+        take_pending(self.input_subscriptions)  # inputs before control, also when this node fell behind
         sup = self.supervisor
         if sup.k_d is None and self.k_d is not None and self.reference is not None and k >= self.k_d:
             sup.detect(self.k_d, self.reference.psi_kd)  # eq. (34): regular control for k < k_d
         z_dot = math.nan
-        vel = self.velocity
+        vel = self.velocity_history.at(now)
         if vel is not None and age_ok(now, vel[0], self.velocity_max_age_s, max_ahead_s=self.period_s):
             z_dot = vel[1]
         else:
             self.health.drop("stale_velocity", f"velocity stale or missing at t={now:.3f} s: regular thrust = m g")
         psi: float | None = None
-        att = self.attitude
+        att = self.attitude_history.at(now)
         if att is not None and age_ok(now, att.t, self.attitude_max_age_s, max_ahead_s=self.period_s):
             psi = wrap(att.yaw)
         else:
             self.health.drop("stale_attitude", f"attitude stale or missing at t={now:.3f} s: no heading hold")
         tick = _Tick(k, k * self.period_s, z_dot, psi)
-        out = self.vpc_output
+        out = self.vpc_output_history.at(tick.t)
         has_own_output = out is not None and round(out.t / self.period_s) == k
         if sup.mode is Mode.AVOIDING and self.vpc_output_wait_s > 0.0 and not has_own_output:
             self._pending = tick
@@ -272,7 +297,7 @@ class ResolutionSupervisorNode(Node):
         """Step the supervisor for ``tick`` with the freshest VPC output; publish the setpoint of ``t_k``."""
         sup = self.supervisor
         k, now, z_dot, psi = tick.k, tick.t, tick.z_dot, tick.psi
-        out = self.vpc_output
+        out = self.vpc_output_history.at(now)
         use_vpc = (
             sup.mode is Mode.AVOIDING
             and out is not None

@@ -18,8 +18,11 @@ for it). Every node now runs with a 0.5 ms switch interval (:func:`~.common.run_
 ``--multithreaded`` shortens it further to 0.2 ms, which recovered the ticks at about twice the
 single-threaded CPU.
 
-Each tick, once a reference exists and the features (within ``features_max_age_s`` of now), the
-attitude and the velocity (within ``state_max_age_s``) are fresh, the features are predicted to
+Each tick first runs the callbacks of the input messages already queued, then takes, of each input,
+the newest sample stamped at or before the tick (as the in-process pipeline does, also when the node
+fell behind; see :mod:`.input_history`). Once a reference exists and the features (within
+``features_max_age_s`` of now), the attitude and the velocity (within ``state_max_age_s``) are
+fresh, the features are predicted to
 now (``sigma + sigma_dot dt`` clamped to [0, pi], ``gamma + gamma_dot dt`` wrapped), the state
 ``x = [z_dot, psi, omega, sigma, gamma]`` is formed and the VPC stepped. Published, stamped with
 the tick's time:
@@ -78,6 +81,7 @@ from spiral_avoid.nodes.conversions import (
     parse_velocity,
     vpc_output_names,
 )
+from spiral_avoid.nodes.input_history import StampedHistory, take_pending
 
 NODE_NAME = "vpc_controller"
 SOLVE_TIME_WINDOW = 400  # solves kept for the min/median/max in /diagnostics (10 s at 40 Hz)
@@ -117,11 +121,12 @@ class VPCControllerNode(Node):
         self.cfg = VPCConfig.from_params(self.params)
         self.vpc = SphericalVPC(self.cfg)
         self.names = vpc_output_names(self.cfg.horizon)
-        # Latest inputs; written by the input group, read by the control group (whole-object swaps).
+        # Inputs, written by the input group (or by a tick taking what is queued), read by the control
+        # group: the reference as a whole-object swap, the rest as short histories by stamp.
         self.reference: Reference | None = None
-        self.features: FeatureEstimate | None = None
-        self.attitude: Attitude | None = None
-        self.velocity: tuple[float, float] | None = None
+        self.feature_history: StampedHistory[FeatureEstimate] = StampedHistory()
+        self.attitude_history: StampedHistory[Attitude] = StampedHistory()
+        self.velocity_history: StampedHistory[tuple[float, float]] = StampedHistory()
         self._used_reference: Reference | None = None  # the reference the warm start belongs to
         self.solve_times: deque[float] = deque(maxlen=SOLVE_TIME_WINDOW)
 
@@ -143,17 +148,21 @@ class VPCControllerNode(Node):
             Float64, topics.VPC_SOLVE_TIME.name, topics.qos_for(topics.VPC_SOLVE_TIME)
         )
         g = self.input_group
-        self.create_subscription(
-            JointState, topics.REFERENCE.name, self.on_reference, topics.qos_for(topics.REFERENCE), callback_group=g
-        )
-        self.create_subscription(
-            JointState, topics.FEATURES.name, self.on_features, topics.qos_for(topics.FEATURES), callback_group=g
-        )
-        self.create_subscription(
-            Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE), callback_group=g
-        )
-        self.create_subscription(
-            TwistStamped, topics.VELOCITY.name, self.on_velocity, topics.qos_for(topics.VELOCITY), callback_group=g
+        self.input_subscriptions = (
+            self.create_subscription(
+                JointState, topics.REFERENCE.name, self.on_reference, topics.qos_for(topics.REFERENCE),
+                callback_group=g,
+            ),
+            self.create_subscription(
+                JointState, topics.FEATURES.name, self.on_features, topics.qos_for(topics.FEATURES), callback_group=g
+            ),
+            self.create_subscription(
+                Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE), callback_group=g
+            ),
+            self.create_subscription(
+                TwistStamped, topics.VELOCITY.name, self.on_velocity, topics.qos_for(topics.VELOCITY),
+                callback_group=g,
+            ),
         )
         self.timer = self.create_timer(self.period_s, self.on_tick, callback_group=self.control_group)
         self.loop_timing = self.health.time_loop(self.period_s)
@@ -178,22 +187,37 @@ class VPCControllerNode(Node):
         self.health.seen("reference", ref.t)
 
     def on_features(self, msg: JointState) -> None:
-        """Store the latest features."""
+        """Store the features by their frame's stamp."""
         f = self.health.accept("features", parse_features, msg, lambda v: v.t)
         if f is not None:
-            self.features = f
+            self.feature_history.add(f.t, f)
 
     def on_attitude(self, msg: Imu) -> None:
-        """Store the latest attitude (heading and yaw rate)."""
+        """Store the attitude (heading and yaw rate) by stamp."""
         a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
         if a is not None:
-            self.attitude = a
+            self.attitude_history.add(a.t, a)
 
     def on_velocity(self, msg: TwistStamped) -> None:
-        """Store the latest vertical speed."""
+        """Store the vertical speed by stamp."""
         v = self.health.accept("velocity", parse_velocity, msg, lambda v: v[0])
         if v is not None:
-            self.velocity = v
+            self.velocity_history.add(v[0], v)
+
+    @property
+    def features(self) -> FeatureEstimate | None:
+        """The newest features received."""
+        return self.feature_history.latest()
+
+    @property
+    def attitude(self) -> Attitude | None:
+        """The newest attitude received."""
+        return self.attitude_history.latest()
+
+    @property
+    def velocity(self) -> tuple[float, float] | None:
+        """The newest (stamp, z_dot) received."""
+        return self.velocity_history.latest()
 
     # --- control ---------------------------------------------------------------------------------
 
@@ -207,7 +231,10 @@ class VPCControllerNode(Node):
 
     def _tick(self) -> None:
         now = now_s(self)
-        ref, f, att, vel = self.reference, self.features, self.attitude, self.velocity
+        take_pending(self.input_subscriptions)  # inputs before control, also when this node fell behind
+        ref = self.reference
+        f, att = self.feature_history.at(now), self.attitude_history.at(now)
+        vel = self.velocity_history.at(now)
         if ref is None:
             self.health.note("ticks_without_reference", "no reference yet: no VPC output")
             return
