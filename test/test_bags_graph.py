@@ -8,18 +8,24 @@ of the same step to 1e-9 for at least 95 % of the steps. The supervisor and the 
 ``/clock`` update, and the supervisor waits for the VPC output of its own step (lock step, see
 ``resolution_supervisor``), so while avoiding it applies the command of the same step as the
 in-process pipeline (and offline replay) does: measured, every avoiding step of seed 0 (134/134)
-to 1e-9. The one-step slack remains for a step whose wait expired on a loaded machine (it then
-flies the previous step's command). The 0.01 covers regular control: before ``k_d`` the graph's
+to 1e-9. The replay starts the supervisor with a long wait (``SUPERVISOR_WAIT_S``, 0.2 s of wall
+time; half a control period in flight, which a loaded CI machine overran in 11 of 134 steps);
+a step whose wait still expired flies the previous step's command, the report counts those, and
+the one-step slack is for them. The 0.01 covers regular control: before ``k_d`` the graph's
 heading hold starts from a heading sampled at another step (about 2e-4 rad/s of yaw-rate offset
 on seed 0), and after ``k_s`` it holds the heading it had when it resumed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import shlex
+import signal
 import struct
 import subprocess
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -226,15 +232,69 @@ def _setpoints(path: Path) -> dict[int, tuple[float, float]]:
     return out
 
 
+def _child_pids(module: str) -> list[int]:
+    """Pids of this process's children running ``python -m <module>``."""
+    me, found = os.getpid(), []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == me and module.encode() in argv:
+            found.append(int(d.name))
+    return found
+
+
+class Stalls(threading.Thread):
+    """Stop each child process running one of ``modules`` in turn for ``stop_s``, then all run for
+    ``gap_s`` (SIGSTOP/SIGCONT): a loaded machine on demand."""
+
+    def __init__(self, *modules: str, stop_s: float = 0.03, gap_s: float = 0.02) -> None:
+        super().__init__(daemon=True)
+        self.modules, self.stop_s, self.gap_s = modules, stop_s, gap_s
+        self.done = threading.Event()
+        self.stalls = 0
+
+    def run(self) -> None:
+        while not self.done.is_set():
+            for pid in (pid for m in self.modules for pid in _child_pids(m)):
+                try:
+                    os.kill(pid, signal.SIGSTOP)
+                    self.done.wait(self.stop_s)
+                finally:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(pid, signal.SIGCONT)
+                self.stalls += 1
+            self.done.wait(self.gap_s)
+
+    def __enter__(self) -> Stalls:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.done.set()
+        self.join()
+
+
 def test_graph_replay_agrees_with_offline_replay(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bag = tmp_path / "flight"
     flight_bag(bag, duration_s=GRAPH_DURATION_S)
     code = replay_main([str(bag), "--out", str(tmp_path / "off"), "--report", str(tmp_path / "off.json")])
     assert code == 0
-    code = replay_main([str(bag), "--mode", "graph", "--start-nodes", "--rate", "50", "--settle", "1.5",
-                        "--out", str(tmp_path / "graph"), "--report", str(tmp_path / "graph.json")])
+    # The VPC is stopped for 30 ms in every 50 ms, longer than a control period (a loaded machine): the
+    # replay stays in lock step (the supervisor waits for the VPC's output of its step) and the VPC takes
+    # the inputs queued before it computes, so the graph still flies every step's own command. Measured:
+    # with the supervisor's flight wait (12.5 ms) 110/134; before the nodes took queued inputs first,
+    # 123/134 in 3 of 10 runs (feature_ingest paired a frame with an older attitude).
+    with Stalls("spiral_avoid.nodes.vpc_controller") as stalls:
+        code = replay_main([str(bag), "--mode", "graph", "--start-nodes", "--rate", "50", "--settle", "1.5",
+                            "--out", str(tmp_path / "graph"), "--report", str(tmp_path / "graph.json")])
     capsys.readouterr()
     assert code == 0
+    assert stalls.stalls >= 10
     off = json.loads((tmp_path / "off.json").read_text())
     gr = json.loads((tmp_path / "graph.json").read_text())
     assert gr["mode"] == "graph" and gr["inputs"] == off["inputs"]
@@ -257,6 +317,19 @@ def test_graph_replay_agrees_with_offline_replay(tmp_path: Path, capsys: pytest.
     same = sum(1 for k in avoiding if max(abs(g[k][0] - a[k][0]), abs(g[k][1] - a[k][1])) <= 1e-9)
     with capsys.disabled():
         print(f"\ngraph replay: {matched}/{len(common)} setpoints up to k_s within tolerance; while avoiding "
-              f"{same}/{len(avoiding)} equal to the same step's to 1e-9; k_s offline {off['k_s']}, graph {gr['k_s']}")
-    assert same >= 0.95 * len(avoiding), f"{same}/{len(avoiding)} avoiding steps equal to the same step's"
+              f"{same}/{len(avoiding)} equal to the same step's to 1e-9; k_s offline {off['k_s']}, graph {gr['k_s']}; "
+              f"VPC stalled {stalls.stalls} times, supervisor waits expired {gr['supervisor_waits_expired']}")
+    # A step whose wait expired (the VPC output of its step came more than SUPERVISOR_WAIT_S late) flies the
+    # previous step's command, and the report says how many there were; on an unloaded machine none.
+    n_expired = gr["supervisor_waits_expired"]
+    assert (n_expired > 0) == any("wait for the VPC output" in p for p in gr["problems"])
+    unequal = {k: (g[k][0] - a[k][0], g[k][1] - a[k][1], g[k] == a[k - 1]) for k in avoiding
+               if max(abs(g[k][0] - a[k][0]), abs(g[k][1] - a[k][1])) > 1e-9}
+    # DDS orders messages per writer only: a message of one node may reach another after a /clock (the
+    # replayer's) published later, e.g. the reference at k_d (then the supervisor flies k_d under regular
+    # control) or a frame's features (then the VPC predicts from the frame before): rare, so a little slack.
+    unexplained = [k for k in unequal if k != off["k_d"]]
+    assert same >= 0.95 * len(avoiding) and len(unexplained) <= n_expired + 2, (
+        f"{same}/{len(avoiding)} avoiding steps equal, {n_expired} waits expired; "
+        f"step: (thrust diff, yaw-rate diff, previous step's?) {unequal}")
     assert matched >= 0.95 * len(common), f"{matched}/{len(common)} steps within tolerance"

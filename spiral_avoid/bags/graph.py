@@ -19,10 +19,12 @@ unstamped messages.
 
 Differences from offline replay come from the graph's concurrency and the nodes' own conventions:
 the supervisor waits for the VPC output of its own step only up to ``vpc_output_wait_s`` (then it
-uses the previous step's), the VPC's features are predicted from the frame's stamp, and regular
-control's heading hold starts at the node's first tick. Expect the same decision and ``k_d``,
-``k_s`` within a few steps, and setpoints within the tolerance stated in the test suite (while
-avoiding, normally the offline setpoint of the same step to rounding).
+uses the previous step's, and the report says how often; ``start_nodes`` sets it to
+:data:`SUPERVISOR_WAIT_S`, nodes started by the user keep their own), the VPC's features are
+predicted from the frame's stamp, and regular control's heading hold starts at the node's first
+tick. Expect the same decision and ``k_d``, ``k_s`` within a few steps, and setpoints within the
+tolerance stated in the test suite (while avoiding, the offline setpoint of the same step to
+rounding, also with a loaded machine).
 """
 
 from __future__ import annotations
@@ -46,6 +48,12 @@ from spiral_avoid.nodes import topics
 
 NODE_MODULES = ("feature_ingest", "avoidance_decision", "vpc_controller", "resolution_supervisor")
 STEP_WAIT_S = 0.25
+SUPERVISOR_WAIT_S = 0.2
+"""``vpc_output_wait_s`` of the supervisor that ``start_nodes`` starts (s of wall time).
+
+The replay paces ``/clock`` itself and waits for each step's outputs, so the supervisor may wait
+for the VPC output of its own step much longer than in flight (half a control period); kept below
+:data:`STEP_WAIT_S` so that the supervisor, not the replayer, gives up first."""
 # Subscriptions the four nodes make on the replayed topics (see each node's docstring).
 EXPECTED_SUBSCRIBERS = {topics.CAMERA_BEARING.name: 1, topics.ATTITUDE.name: 3, topics.VELOCITY.name: 2}
 EXPECTED_PUBLISHERS = (topics.FEATURES.name, topics.REFERENCE.name, topics.SETPOINT.name, topics.MODE.name)
@@ -60,6 +68,8 @@ class GraphResult:
     decision: dict[str, Any] | None
     features: int
     problems: list[str] = field(default_factory=list)
+    supervisor_waits_expired: int = 0
+    """Steps the supervisor flew with the previous step's VPC output (its ``vpc_output_waits_expired``)."""
 
 
 def start_node_processes(*, overtaking: bool, params_files: Sequence[str] = ()) -> list[subprocess.Popen[bytes]]:
@@ -71,6 +81,8 @@ def start_node_processes(*, overtaking: bool, params_files: Sequence[str] = ()) 
             ros_args += ["--params-file", str(f)]
         if name == "avoidance_decision" and overtaking:
             ros_args += ["-p", "overtaking:=true"]
+        if name == "resolution_supervisor":
+            ros_args += ["-p", f"vpc_output_wait_s:={SUPERVISOR_WAIT_S}"]
         procs.append(subprocess.Popen(
             [sys.executable, "-m", f"spiral_avoid.nodes.{name}", *ros_args],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ),
@@ -130,7 +142,7 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
     node = rclpy.create_node("spiral_avoid_replay", context=ctx)
     lock = threading.Lock()
     state: dict[str, Any] = {"clock_ns": 0, "last_feature_ns": -1, "last_feature_ready": False,
-                             "last_setpoint_ns": -1, "last_vpc_ns": -1}
+                             "last_setpoint_ns": -1, "last_vpc_ns": -1, "waits_expired": 0}
     captured: list[tuple[int, str, Any]] = []
     out = Outputs()
     decision: dict[str, Any] | None = None
@@ -206,6 +218,9 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
                         if kv.key == "k_s":
                             with lock, contextlib.suppress(ValueError):
                                 out.k_s = int(kv.value)
+                        elif kv.key == "vpc_output_waits_expired":
+                            with lock, contextlib.suppress(ValueError):
+                                state["waits_expired"] = int(kv.value)
 
         subs = (
             (JointState, topics.FEATURES, on_features), (JointState, topics.REFERENCE, on_reference),
@@ -287,8 +302,12 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
             stop_node_processes(procs)
     if decision is None and inputs.bearings:
         problems.append("the graph published no decision")
+    if state["waits_expired"]:
+        problems.append(f"the supervisor's wait for the VPC output of its own step expired {state['waits_expired']} "
+                        "time(s): those steps flew the previous step's VPC command (a loaded machine)")
     captured.sort(key=lambda e: e[0])
-    return GraphResult(outputs=out, messages=captured, decision=decision, features=features, problems=problems)
+    return GraphResult(outputs=out, messages=captured, decision=decision, features=features, problems=problems,
+                       supervisor_waits_expired=int(state["waits_expired"]))
 
 
 def _wait(cond: Any, lock: threading.Lock, timeout_s: float = STEP_WAIT_S) -> bool:

@@ -349,7 +349,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int, str | None]:
         replayed, outputs, decision = g.outputs, g.messages, g.decision
         frames = {"features": g.features}
         problems += g.problems
-        extra = {"rate": args.rate}
+        extra = {"rate": args.rate, "supervisor_waits_expired": g.supervisor_waits_expired}
     report = build_report(bag=bag, bag_arg=args.bag, mode=args.mode, inputs=inputs, ignored=ignored,
                           replayed=replayed, recorded=recorded, dt=dt, decision=decision, overtaking=overtaking,
                           frames=frames, problems=problems, thrust_tol=args.thrust_tol,
