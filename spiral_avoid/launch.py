@@ -24,7 +24,10 @@ launcher of its own. It
 Recording (``--record DIR``): a seventh child, ``python -m spiral_avoid.bags.recorder --out DIR
 --all --use-sim-time``, started before the nodes with the graph's environment. The simulator
 counts it among ``wait_for_nodes``, so sim time (and with it every message of the run, pre-roll
-included) starts only once the recorder is subscribed and reporting on ``/diagnostics``. It is
+included) starts only once the recorder is subscribed and reporting on ``/diagnostics``. When the
+simulator finishes, the launcher waits (up to 5 s) until the recorder's per-topic counts show every
+message the simulator published (``recording_complete`` in the outcome), since a writer's samples
+not yet acknowledged die with its process; then it stops the nodes. The recorder is
 stopped last, with SIGINT, after every node has stopped, so the bag is closed properly (summary,
 footer, ``metadata.yaml``) and holds the nodes' final messages. Its exit status is in
 ``nodes_exit_codes`` as ``recorder``; the outcome names the bag and the command that replays it
@@ -96,6 +99,10 @@ NODES = (
 SIM = "quadrotor_sim"
 RECORDER = "recorder"
 """The bag recorder child (``--record``)."""
+RECORDER_REPORT_PERIOD_S = 0.2
+"""Wall period of the recorder's ``/diagnostics`` reports (its per-topic counts) in a launch."""
+RECORDER_DRAIN_S = 5.0
+"""Wall time the launcher waits, once the sim finished, for the recorder to have the sim's data."""
 MONITOR = "spiral_avoid_launch_monitor"
 """Node name of the launcher's monitor (it reports on /diagnostics when the sim must wait for it)."""
 COLLISION_RADIUS_M = 0.25
@@ -255,6 +262,8 @@ class Graph:
         self.offboard_port = cfg.offboard_port or free_udp_port()
         self.children: dict[str, Child] = {}
         self.overrides_file = self.log_dir / "launch_overrides.yaml"
+        self.recording_behind: list[str] = []
+        """Sim topics the recorder had not written every message of when the graph was stopped."""
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -301,7 +310,8 @@ class Graph:
         if name == RECORDER:
             assert self.cfg.record_dir is not None
             return [sys.executable, "-m", "spiral_avoid.bags.recorder", "--out", str(self.cfg.record_dir), "--all",
-                    "--use-sim-time", "--wait-for-publishers", ",".join(graph_topics())]
+                    "--use-sim-time", "--wait-for-publishers", ",".join(graph_topics()),
+                    "--report-period", str(RECORDER_REPORT_PERIOD_S)]
         cmd = [sys.executable, "-m", f"spiral_avoid.nodes.{name}", "--ros-args", "--params-file", str(self.params_file)]
         if name != SIM:
             cmd += ["-p", "use_sim_time:=true"]
@@ -694,6 +704,35 @@ class Monitor:
         rclpy.try_shutdown(context=self.context)  # type: ignore[attr-defined]
 
 
+SIM_DATA_COUNTS = (("/sim/own/pose", "instants"), ("/sim/intruder/pose", "instants"), ("/sim/range", "instants"),
+                   ("/camera/bearing", "frames"))
+"""The sim's data topics and the key of its ``/diagnostics`` status counting what it published on each."""
+
+
+def recording_behind(sim: Mapping[str, str], recorder: Mapping[str, str]) -> list[str]:
+    """Sim topics of which the recorder's report (``count:<topic>``) has fewer messages than the sim's
+    report says it published (:data:`SIM_DATA_COUNTS`); every one when either report is missing."""
+    from spiral_avoid.bags.recorder import COUNT_KEY
+
+    behind = []
+    for topic, key in SIM_DATA_COUNTS:
+        published, written = sim.get(key, ""), recorder.get(COUNT_KEY + topic, "0")
+        if not (published.isdigit() and written.isdigit() and int(written) >= int(published)):
+            behind.append(topic)
+    return behind
+
+
+def wait_for_recording(mon: Monitor, timeout_s: float) -> list[str]:
+    """Spin ``mon`` until the recorder has written every message the sim published (at most ``timeout_s``
+    of wall time); returns the topics still behind (see :func:`recording_behind`)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        behind = recording_behind(mon.sim(), mon.diagnostics.get(RECORDER, {}))
+        if not behind or time.monotonic() >= deadline:
+            return behind
+        mon.spin(0.05)
+
+
 def _source_ns(info: Any) -> int | None:
     """The DDS source timestamp (ns, wall clock) of a received message, if the middleware gave one."""
     try:
@@ -754,7 +793,8 @@ def outcome_record(
     (each node's ``scheduling`` report, e.g. its SCHED_FIFO priority), ``loop_timing`` (the 40 Hz
     loops' own jitter reports, :data:`LOOP_KEYS`, over each node's life), ``encounter`` (the
     record), ``bag`` and ``replay_command`` (null unless recording; ``recorder_summary``: the
-    recorder's last line), ``plot`` (``path``, ``samples``, ``k_d``, ``k_s`` indices; null unless
+    recorder's last line; ``recording_complete``: the recorder had written every message the sim
+    published before the graph was stopped), ``plot`` (``path``, ``samples``, ``k_d``, ``k_s`` indices; null unless
     plotting), the sim's counters and the plumbing.
     """
     cfg = graph.cfg
@@ -793,6 +833,7 @@ def outcome_record(
         "bag": None if cfg.record_dir is None else str(cfg.record_dir),
         "replay_command": cfg.replay_command,
         "recorder_summary": graph.recorder_summary(),
+        "recording_complete": None if cfg.record_dir is None else not graph.recording_behind,
         "plot": None if plot is None else dict(plot),
         "encounter": cfg.encounter.to_dict(),
         "duration_s": cfg.fly_s,
@@ -806,6 +847,7 @@ def outcome_record(
                 "max_step_lateness_ms",
                 "achieved_real_time_factor",
                 "frames",
+                "instants",
                 "steps_offboard",
                 "steps_own_controller",
                 "setpoints_received",
@@ -1003,7 +1045,13 @@ def run_graph(
                 line = status_line(mon, cfg.fly_s)
                 print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
                 next_status = now + (0.25 if tty else 2.0)
-        # Late messages (final diagnostics, k_s) are already in; stop the nodes.
+        # Late messages (final diagnostics, k_s) are already in; the recorder must have the sim's data of
+        # the last instant too before the sim exits (a reliable writer's unacknowledged samples die with it).
+        if status == "finished" and cfg.record_dir is not None:
+            graph.recording_behind = wait_for_recording(mon, RECORDER_DRAIN_S)
+            if graph.recording_behind:
+                print(f"spiral-avoid-launch: warning: after {RECORDER_DRAIN_S:g} s the recorder still lacked "
+                      f"messages of {', '.join(graph.recording_behind)} (the bag misses them)", file=sys.stderr)
         if tty and not quiet:
             print(file=sys.stderr)
         exit_codes = graph.stop()

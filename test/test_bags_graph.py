@@ -106,6 +106,8 @@ def test_the_launcher_records_the_whole_run_and_its_replay_command_reproduces_th
     assert set(outcome["nodes_exit_codes"]) == {"recorder", "quadrotor_sim", "mavlink_bridge", "feature_ingest",
                                                 "avoidance_decision", "vpc_controller", "resolution_supervisor"}
     assert outcome["nodes_exit_codes"]["recorder"] == 0
+    # The graph was stopped only once the recorder had every message the sim published.
+    assert outcome["recording_complete"] is True
     # The sim waited for the recorder (and the monitor): it started on OFFBOARD, not on a start-up timeout.
     assert outcome["sim"]["start_reason"] == "armed in OFFBOARD"
     assert outcome["bag"] == str(path)
@@ -160,7 +162,8 @@ def test_the_launcher_plots_the_flight_from_every_instant(graph_bag: tuple[Path,
     bag = read_bag(path)
     start_ns = round(outcome["encounter_start_sim_s"] * 1e9)
     own = [s for s in (_stamp(bag, m) for m in bag.on("/sim/own/pose")) if s >= start_ns]
-    assert plot["samples"] == round(GRAPH_DURATION_S / CONTROL_PERIOD_S) + 1 == len(own)
+    instants = round(GRAPH_DURATION_S / CONTROL_PERIOD_S) + 1
+    assert plot["samples"] == instants == len(own) == int(outcome["sim"]["instants"])
     assert plot["k_d"] == round(outcome["k_d_s"] / CONTROL_PERIOD_S)
     assert plot["k_s"] == round(outcome["k_s_s"] / CONTROL_PERIOD_S)
     # Every J_psi* the supervisor published arrived and landed on the instant of its own step.

@@ -171,3 +171,50 @@ def test_status_is_held_back_until_every_awaited_topic_has_a_publisher(tmp_path:
             assert h.spin_until(lambda: reports() > 0, timeout_s=5.0)
     finally:
         writer.close()
+
+
+def test_status_counts_each_topic_written_at_the_report_period(tmp_path: Path) -> None:
+    """The per-topic counts (``count:<topic>``) the launcher waits on before it stops the graph, reported
+    every ``report_period_s``."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from node_harness import Harness
+    from std_msgs.msg import String
+
+    from spiral_avoid.bags.recorder import COUNT_KEY, make_recorder_node
+    from spiral_avoid.bags.writer import BagWriter
+    from spiral_avoid.nodes import topics
+
+    writer = BagWriter(tmp_path / "bag")
+    try:
+        with Harness() as h:
+            diags = h.collect(topics.DIAGNOSTICS, DiagnosticArray)
+            h.add(make_recorder_node(writer, topics=["/counted"], discovery_period_s=0.05, report_period_s=0.1,
+                                     context=h.context))
+            pub = h.probe.create_publisher(String, "/counted", 10)
+            assert h.spin_until(lambda: pub.get_subscription_count() > 0)
+            for i in range(7):
+                pub.publish(String(data=str(i)))
+
+            def counted() -> str | None:
+                for arr in reversed(diags):
+                    for st in arr.status:
+                        if st.name == "recorder":
+                            return next((kv.value for kv in st.values if kv.key == COUNT_KEY + "/counted"), None)
+                return None
+
+            assert h.spin_until(lambda: counted() == "7", timeout_s=5.0)
+            n = sum(1 for arr in diags for st in arr.status if st.name == "recorder")
+            h.spin_for(1.0)
+            assert sum(1 for arr in diags for st in arr.status if st.name == "recorder") - n >= 5  # ~10 per s
+    finally:
+        writer.close()
+    assert writer.topics["/counted"].count == 7
+
+
+@pytest.mark.parametrize("period", ["0", "nan", "-1", "1e9"])
+def test_a_report_period_out_of_range_is_one_line_and_status_2(tmp_path: Path, period: str) -> None:
+    proc = subprocess.run([python(), "-m", "spiral_avoid.bags.recorder", "--out", str(tmp_path / "b"), "--all",
+                           "--report-period", period], capture_output=True, text=True, env=child_env(), timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "--report-period" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "b").exists()  # refused before anything was created

@@ -114,3 +114,35 @@ def test_record_into_an_existing_directory_or_plot_to_a_non_png_is_refused(
     assert "already exists" in capsys.readouterr().err
     assert launch.main(["--plot", str(tmp_path / "f.svg"), "--quiet"]) == 2
     assert "expected a .png" in capsys.readouterr().err
+
+
+SIM_REPORT = {"instants": "321", "frames": "80"}
+ALL_WRITTEN = {"count:/sim/own/pose": "321", "count:/sim/intruder/pose": "321", "count:/sim/range": "321",
+               "count:/camera/bearing": "80"}
+
+
+@pytest.mark.parametrize(
+    ("sim", "recorder", "behind"),
+    [
+        (SIM_REPORT, ALL_WRITTEN, []),
+        (SIM_REPORT, {**ALL_WRITTEN, "count:/sim/own/pose": "320"}, ["/sim/own/pose"]),  # the last instant lost
+        (SIM_REPORT, {**ALL_WRITTEN, "count:/camera/bearing": "81"}, []),  # more than published: pre-roll extras
+        (SIM_REPORT, {k: v for k, v in ALL_WRITTEN.items() if k != "count:/sim/range"}, ["/sim/range"]),
+        (SIM_REPORT, {}, ["/sim/own/pose", "/sim/intruder/pose", "/sim/range", "/camera/bearing"]),  # no report yet
+        ({}, ALL_WRITTEN, ["/sim/own/pose", "/sim/intruder/pose", "/sim/range", "/camera/bearing"]),  # no sim report
+        ({"instants": "x", "frames": "80"}, ALL_WRITTEN, ["/sim/own/pose", "/sim/intruder/pose", "/sim/range"]),
+    ],
+    ids=["complete", "one-missing", "extra", "topic-absent", "no-recorder-report", "no-sim-report", "garbled"],
+)
+def test_recording_behind_names_the_sim_topics_the_recorder_lacks(
+        sim: dict[str, str], recorder: dict[str, str], behind: list[str]) -> None:
+    assert launch.recording_behind(sim, recorder) == behind
+
+
+def test_the_sim_data_counts_name_the_contracts_topics() -> None:
+    from spiral_avoid.nodes import topics
+
+    names = {t for t, _ in launch.SIM_DATA_COUNTS}
+    assert names == {topics.TRUTH_OWN.name, topics.TRUTH_INTRUDER.name, topics.TRUTH_RANGE.name,
+                     topics.CAMERA_BEARING.name}
+    assert {t.publisher for t in topics.ALL_TOPICS if t.name in names} == {"quadrotor_sim"}

@@ -27,7 +27,9 @@ of wall time (default 0.5 s); a recorder killed with SIGKILL leaves a readable b
 the last flush period. SIGINT/SIGTERM close the bag properly (summary, footer, ``metadata.yaml``).
 Prints ``recording to DIR`` on stdout once subscribed.
 
-Status: ``/diagnostics`` (status named ``recorder``: bag, messages, topics, flushes) every second.
+Status: ``/diagnostics`` (status named ``recorder``: bag, messages, topics, flushes, and
+``count:<topic>``, the messages written of each topic) every ``--report-period`` s (default 1) of
+wall time.
 With ``--wait-for-publishers`` the first report is held back until every listed topic has a
 publisher matched to the recorder's subscription (checked every 0.1 s of wall time), so a
 launcher that waits for the recorder's report (``spiral-avoid-launch --record``) starts the run
@@ -60,9 +62,13 @@ def _hash_string(th: Any) -> str:
     return ""
 
 
+COUNT_KEY = "count:"
+"""Prefix of the per-topic message counts in the recorder's ``/diagnostics`` status."""
+
+
 def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclude: str | None = None,
                        discovery_period_s: float = 0.5, wait_for_publishers: Sequence[str] = (),
-                       **node_kwargs: Any) -> Any:
+                       report_period_s: float = 1.0, **node_kwargs: Any) -> Any:
     """Build the recorder node (rclpy imported here so the module imports without a ROS environment)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.clock import Clock
@@ -96,7 +102,7 @@ def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclu
             self.create_timer(max(0.05, writer.flush_period_s / 2.0) if writer.flush_period_s < 1e9 else 1.0,
                               self.writer.tick, clock=steady)
             self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS.name, qos_for(DIAGNOSTICS))
-            self.create_timer(1.0, self.report, clock=steady)
+            self.create_timer(report_period_s, self.report, clock=steady)
             if self.waiting_for:
                 self._log().info(f"reporting on /diagnostics once these topics have a publisher: "
                                  f"{', '.join(self.waiting_for)}")
@@ -122,7 +128,8 @@ def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclu
             st = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.get_name(), hardware_id="spiral_avoid",
                                   message=f"recording to {self.writer.path}")
             values = {"messages": str(self.writer.message_count), "topics": str(len(self.writer.topics)),
-                      "flushes": str(self.writer.flushes), "bag": str(self.writer.path)}
+                      "flushes": str(self.writer.flushes), "bag": str(self.writer.path),
+                      **{f"{COUNT_KEY}{name}": str(rec.count) for name, rec in sorted(self.writer.topics.items())}}
             st.values = [KeyValue(key=k, value=v) for k, v in values.items()]
             arr = DiagnosticArray(status=[st])
             arr.header.stamp = self.get_clock().now().to_msg()
@@ -223,6 +230,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none")
     ap.add_argument("--wait-for-publishers", default="", metavar="T1,T2,...",
                     help="report on /diagnostics only once each of these topics has a matched publisher")
+    ap.add_argument("--report-period", type=float, default=1.0, help="wall seconds between /diagnostics reports")
     return ap
 
 
@@ -233,6 +241,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(own)
     if not args.all and not args.topics:
         print("error: give topics to record or --all", file=sys.stderr)
+        return 2
+    if not 0.01 <= args.report_period <= 3600.0:
+        print(f"error: --report-period must be in [0.01, 3600] s, got {args.report_period:g}", file=sys.stderr)
         return 2
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -253,6 +264,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         node = make_recorder_node(writer, topics=None if args.all else args.topics, exclude=args.exclude,
                                   discovery_period_s=args.discovery_period,
                                   wait_for_publishers=[t.strip() for t in args.wait_for_publishers.split(",")],
+                                  report_period_s=args.report_period,
                                   parameter_overrides=overrides)
         print(f"recording to {args.out}", flush=True)
         executor = SingleThreadedExecutor()

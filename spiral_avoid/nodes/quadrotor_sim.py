@@ -326,6 +326,8 @@ class QuadrotorSimNode(Node):
         self.k_enc = 0  # encounter steps since the encounter start
         self.encounter_start_s: float | None = None
         self.frames = 0
+        self.instants = 0
+        """Instants published on /sim/own/pose, /sim/intruder/pose and /sim/range (one message each)."""
         self.overruns = 0
         self.max_lateness_s = 0.0
         self.min_range_m = math.inf
@@ -618,6 +620,7 @@ class QuadrotorSimNode(Node):
         im.pose.orientation.w = 1.0
         self.intruder_pub.publish(im)
         self.range_pub.publish(Float64(data=rng))
+        self.instants += 1
 
     def _update_health(self) -> None:
         ap = self.server.autopilot
@@ -638,6 +641,7 @@ class QuadrotorSimNode(Node):
             armed=str(ap.armed).lower(),
             failsafe=str(ap.failsafe).lower(),
             frames=str(self.frames),
+            instants=str(self.instants),
             steps_offboard=str(self.vehicle.offboard_steps),
             steps_own_controller=str(self.vehicle.own_steps),
             setpoints_received=str(st.setpoints),
