@@ -45,16 +45,38 @@ def test_empty_history_has_no_sample() -> None:
     assert h.at(1.0) is None and h.latest() is None and len(h) == 0
 
 
-def test_a_sample_with_a_held_stamp_replaces_it_and_depth_drops_the_oldest() -> None:
+def test_a_sample_with_a_held_stamp_replaces_it_and_depth_drops_the_first_arrival() -> None:
     h: StampedHistory[str] = StampedHistory(depth=3)
     for s in STAMPS:
         h.add(s, f"first {s}")
-    h.add(1.025, "second")
+    h.add(1.025, "second")  # replaces, and now arrived last
     assert len(h) == 3 and h.at(1.03) == "second"
     h.add(1.075, "newest")
     assert len(h) == 3
-    assert h.at(0.0) == "second"  # 1.0 went: the oldest kept is 1.025
+    assert h.at(0.0) == "second"  # 1.0 (the first to arrive) went: the earliest stamp kept is 1.025
     assert h.latest() == "newest"
+
+
+def test_after_the_clock_jumps_back_new_samples_are_used_and_the_old_ones_leave() -> None:
+    """A restarted sim (or a second replay into the same nodes) starts its stamps at 0 again."""
+    h: StampedHistory[float] = StampedHistory(depth=4)
+    for i in range(4):
+        h.add(100.0 + i, 100.0 + i)
+    h.add(0.0, 0.0)
+    assert h.at(0.0) == 0.0
+    for i in range(1, 4):
+        h.add(0.025 * i, 0.025 * i)
+    assert h.latest() == pytest.approx(0.075) and h.at(100.0) == pytest.approx(0.075)
+
+
+def test_a_stray_future_stamp_is_never_taken_for_the_present_and_leaves() -> None:
+    h: StampedHistory[float] = StampedHistory(depth=3)
+    h.add(1e9, 1e9)  # e.g. a wall-clock stamp among sim-time ones
+    for t in (1.0, 1.025):
+        h.add(t, t)
+    assert h.at(1.03) == 1.025
+    h.add(1.05, 1.05)  # the stray one arrived first: it goes
+    assert h.latest() == 1.05
 
 
 def test_depth_below_one_is_refused() -> None:
@@ -143,10 +165,37 @@ def test_a_vpc_tick_uses_the_heading_of_its_own_instant_when_newer_inputs_are_qu
             h.publish_attitude(t0 + i * T_S, yaw=0.2 + 0.1 * i, yaw_rate=0.0)
             h.publish_velocity(t0 + i * T_S, z_dot=0.0)
         assert h.spin_until(lambda: node.reference is not None and len(node.attitude_history) == 4
-                            and len(node.velocity_history) == 4 and node.features is not None)
+                            and len(node.velocity_history) == 4 and node.feature_history.latest() is not None)
         h.set_time(t0, wait_for=[node])
         assert h.spin_until(lambda: len(outputs) >= 1)
         assert len(outputs) == 1
         out = outputs[0]
         assert stamp_s(out.header.stamp) == pytest.approx(t0, abs=1e-9)
         assert out.position[3] == pytest.approx(0.2, abs=1e-12)  # psi_0: the heading of t0
+
+
+def test_a_vpc_tick_takes_the_inputs_still_queued_when_it_runs() -> None:
+    """Timers run before subscriptions in one executor wait: a tick whose instant's attitude is still in the
+    node's reader queue takes it first (psi_0 is the heading of t_k, not of t_k - T_s)."""
+    with Harness() as h:
+        node = h.add(VPCControllerNode(context=h.context, parameter_overrides=sim_time_overrides()))
+        outputs: list[JointState] = h.collect(topics.VPC_OUTPUT, JointState)
+        t0 = 60.0
+        h.set_time(t0 - T_S, wait_for=[node])
+        h.publish_reference(t0 - 0.2, SIGMA_REF, GAMMA_REF, 0.2)
+        h.publish_features(t0 - 0.1, math.pi / 2, 1.5, 0.0, 0.01, ready=True)
+        h.publish_attitude(t0 - T_S, yaw=0.1, yaw_rate=0.0)
+        h.publish_velocity(t0 - T_S, z_dot=0.0)
+        assert h.spin_until(lambda: len(node.attitude_history) == 1 and node.reference is not None
+                            and node.feature_history.latest() is not None and len(node.velocity_history) == 1)
+        h.set_time(t0, wait_for=[node])
+        h.spin_for(0.05)
+        n = len(outputs)
+        h.publish_attitude(t0, yaw=0.2, yaw_rate=0.0)
+        h.publish_velocity(t0, z_dot=0.0)
+        time.sleep(0.1)  # in the node's reader queues, not yet taken (nothing spins)
+        node.on_tick()  # the timer's callback runs before the subscriptions'
+        assert h.spin_until(lambda: len(outputs) > n)
+        out = outputs[-1]
+        assert stamp_s(out.header.stamp) == pytest.approx(t0, abs=1e-9)
+        assert out.position[3] == pytest.approx(0.2, abs=1e-12)

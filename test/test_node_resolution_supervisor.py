@@ -25,6 +25,13 @@ HOVER_THRUST = 0.66 * 9.81  # regular control with z_dot = 0, inside [6, 7] N
 VPC_THRUST, VPC_YAW_RATE = 6.8, 0.1
 
 
+def _stamp_of(sample: Any) -> float | None:
+    """Stamp (s) of a stored input sample: a (stamp, value) tuple or a record with ``t``; None if absent."""
+    if sample is None:
+        return None
+    return float(sample[0]) if isinstance(sample, tuple) else float(sample.t)
+
+
 class Rig:
     def __init__(self, h: Harness, **overrides: Any) -> None:
         self.h = h
@@ -43,7 +50,7 @@ class Rig:
         )
         self.h.publisher(topics.VPC_OUTPUT, JointState).publish(msg)
         out = self.node
-        assert self.h.spin_until(lambda: out.vpc_output is not None and out.vpc_output.t == pytest.approx(t))
+        assert self.h.spin_until(lambda: (o := out.vpc_output_history.latest()) is not None and o.t == pytest.approx(t))
 
     def tick(self, k: int, j_s: float | None = None, *, fallback: bool = False, yaw: float = PSI_KD) -> JointState:
         """Run control step ``k`` (sim time k T_s); with a VPC output stamped now when ``j_s`` is given."""
@@ -53,10 +60,10 @@ class Rig:
         node = self.node
         assert self.h.spin_until(
             lambda: (
-                node.velocity is not None
-                and node.velocity[0] == pytest.approx(t)
-                and node.attitude is not None
-                and node.attitude.t == pytest.approx(t)
+                (v := node.velocity_history.latest()) is not None
+                and v[0] == pytest.approx(t)
+                and (a := node.attitude_history.latest()) is not None
+                and a.t == pytest.approx(t)
             )
         )
         if j_s is not None:
@@ -193,7 +200,7 @@ def test_while_avoiding_a_step_waits_for_the_vpc_output_of_the_same_step() -> No
         def clock_then_output(k: int, *, output: bool = True) -> float:
             h.publish_velocity(k * T_S, z_dot=0.0)
             h.publish_attitude(k * T_S, yaw=PSI_KD)
-            assert h.spin_until(lambda: node.velocity is not None and node.velocity[0] == pytest.approx(k * T_S))
+            assert h.spin_until(lambda: _stamp_of(node.velocity_history.latest()) == pytest.approx(k * T_S))
             t0 = time.monotonic()
             h.set_time(k * T_S, wait_for=[node])
             h.spin_for(0.03)  # the solve
@@ -252,7 +259,7 @@ def test_a_supervisor_that_fell_behind_flies_each_step_with_the_vpc_output_of_th
             h.publish_attitude(k * T_S, yaw=PSI_KD)
             msg = joint_state(k * T_S, rig.names, [thrust, yaw_rate, 0.5, *([PSI_KD] * 11)])
             h.publisher(topics.VPC_OUTPUT, JointState).publish(msg)
-        assert h.spin_until(lambda: node.vpc_output is not None and node.vpc_output.t == pytest.approx((k_d + 2) * T_S))
+        assert h.spin_until(lambda: _stamp_of(node.vpc_output_history.latest()) == pytest.approx((k_d + 2) * T_S))
         for k, command in commands.items():
             t0 = time.monotonic()
             h.set_time(k * T_S, wait_for=[node])
@@ -262,6 +269,35 @@ def test_a_supervisor_that_fell_behind_flies_each_step_with_the_vpc_output_of_th
             sp = next(m for m in rig.setpoints if stamp_s(m.header.stamp) == pytest.approx(k * T_S))
             assert sp.header.frame_id == "vpc"
             assert list(sp.position) == pytest.approx(command, abs=1e-12), k
+
+
+def test_a_wait_that_expires_with_its_output_queued_flies_that_output() -> None:
+    """The wall timer of a waiting step may run in the same executor wait as the VPC output it waits for,
+    and timers run first: the step still flies its own output, and no expired wait is counted."""
+    with Harness() as h:
+        rig = Rig(h, vpc_output_wait_s=0.2)
+        node = rig.node
+        diags = h.collect(topics.DIAGNOSTICS, DiagnosticArray)
+        k_d = 700
+        h.set_time((k_d - 1) * T_S, wait_for=[node])
+        h.publish_reference(k_d * T_S, 1.0, -math.pi / 2, PSI_KD)
+        assert h.spin_until(lambda: node.reference is not None)
+        rig.tick(k_d, j_s=0.5)  # avoiding from k_d on
+        k = k_d + 1
+        h.publish_velocity(k * T_S, z_dot=0.0)
+        h.publish_attitude(k * T_S, yaw=PSI_KD)
+        h.set_time(k * T_S, wait_for=[node])
+        h.spin_for(0.02)
+        assert not any(stamp_s(m.header.stamp) == pytest.approx(k * T_S) for m in rig.setpoints)  # waiting
+        h.publisher(topics.VPC_OUTPUT, JointState).publish(
+            joint_state(k * T_S, rig.names, [6.3, -0.07, 0.5, *([PSI_KD] * 11)]))
+        time.sleep(0.1)  # in the node's reader queue, not yet taken (nothing spins)
+        node.on_wait_expired()  # the timer's callback runs before the subscription's
+        assert h.spin_until(lambda: any(stamp_s(m.header.stamp) == pytest.approx(k * T_S) for m in rig.setpoints))
+        sp = next(m for m in rig.setpoints if stamp_s(m.header.stamp) == pytest.approx(k * T_S))
+        assert list(sp.position) == pytest.approx([6.3, -0.07], abs=1e-12)
+        h.spin_for(0.15)
+        assert counter(diags, "resolution_supervisor", "vpc_output_waits_expired") == 0
 
 
 def test_executable_starts_and_stops_on_sigint() -> None:

@@ -134,8 +134,8 @@ def test_silent_without_reference_and_with_stale_features(rig: Rig) -> None:
     assert len(rig.outputs) >= 8
 
     # features stop: at most features_max_age_s (2 image periods) later the output stops
-    assert rig.node.features is not None
-    last_features_t = rig.node.features.t
+    assert rig.node.feature_history.latest() is not None
+    last_features_t = rig.node.feature_history.latest().t  # type: ignore[union-attr]
     n_before = len(rig.outputs)
     rig.run(0.6, features=False)
     stamps = [stamp_s(m.header.stamp) for m in rig.outputs]

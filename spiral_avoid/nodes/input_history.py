@@ -9,15 +9,18 @@ on inputs one or more periods old (seen in graph replay: a VPC tick at ``t_k`` u
 
 - :func:`take_pending` runs, at the start of a tick, the callback of every message already queued
   on the node's input subscriptions;
-- :class:`StampedHistory` keeps the last few samples of an input by stamp, so that a tick picks
-  the one of its own instant (:meth:`StampedHistory.at`) even when newer ones have arrived, in
-  whatever order two executor threads stored them.
+- :class:`StampedHistory` keeps the last few samples of an input, so that a tick picks the one of
+  its own instant (:meth:`StampedHistory.at`) even when newer ones have arrived.
+
+Under a single-threaded executor (``ros2 run``'s default here) this gives a tick every message
+queued when it starts. Under ``--multithreaded`` it is best effort: an input thread may have taken
+the message of ``t_k`` and not stored it yet when the tick looks.
 """
 
 from __future__ import annotations
 
-import bisect
 import threading
+from collections import deque
 from collections.abc import Iterable
 from typing import Any, Generic, TypeVar
 
@@ -34,49 +37,51 @@ TAKE_LIMIT = 64
 
 
 class StampedHistory(Generic[T]):
-    """The last ``depth`` samples of one input, ordered by stamp (s, node clock); thread-safe.
+    """The last ``depth`` samples of one input to arrive, looked up by stamp (s, node clock); thread-safe.
 
-    A sample with the stamp of one already held replaces it.
+    The oldest *arrival* goes first, so samples from before a clock jump back (a restarted sim, a
+    second replay) or stray future stamps leave after ``depth`` new ones. A sample with the stamp of
+    one already held replaces it.
     """
 
     def __init__(self, depth: int = DEFAULT_DEPTH) -> None:
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
         self.depth = depth
-        self._stamps: list[float] = []
-        self._values: list[T] = []
+        self._samples: deque[tuple[float, T]] = deque(maxlen=depth)
         self._lock = threading.Lock()
 
     def add(self, t: float, value: T) -> None:
-        """Store ``value`` stamped ``t`` (s); the oldest sample goes when more than ``depth`` are held."""
+        """Store ``value`` stamped ``t`` (s)."""
         with self._lock:
-            i = bisect.bisect_left(self._stamps, t)
-            if i < len(self._stamps) and self._stamps[i] == t:
-                self._values[i] = value
-                return
-            self._stamps.insert(i, t)
-            self._values.insert(i, value)
-            if len(self._stamps) > self.depth:
-                del self._stamps[0], self._values[0]
+            for i, (s, _) in enumerate(self._samples):
+                if s == t:
+                    del self._samples[i]
+                    break
+            self._samples.append((t, value))
 
     def at(self, t: float) -> T | None:
-        """The newest sample stamped at or before ``t`` (+ :data:`SNAP_S`); if every sample is newer, the
-        oldest one (the caller's age check decides whether a sample ahead of its clock is usable);
-        None when empty."""
+        """The sample with the newest stamp at or before ``t`` (+ :data:`SNAP_S`); if every stamp is later,
+        the one with the earliest stamp (the caller's age check decides whether a sample ahead of its
+        clock is usable); None when empty."""
         with self._lock:
-            if not self._values:
+            if not self._samples:
                 return None
-            i = bisect.bisect_right(self._stamps, t + SNAP_S) - 1
-            return self._values[max(i, 0)]
+            before = [e for e in self._samples if e[0] <= t + SNAP_S]
+            return max(before, key=_stamp)[1] if before else min(self._samples, key=_stamp)[1]
 
     def latest(self) -> T | None:
-        """The newest sample, or None."""
+        """The sample with the newest stamp, or None."""
         with self._lock:
-            return self._values[-1] if self._values else None
+            return max(self._samples, key=_stamp)[1] if self._samples else None
 
     def __len__(self) -> int:
         with self._lock:
-            return len(self._values)
+            return len(self._samples)
+
+
+def _stamp(entry: tuple[float, Any]) -> float:
+    return entry[0]
 
 
 def take_pending(subscriptions: Iterable[Any], limit: int = TAKE_LIMIT) -> int:

@@ -8,19 +8,19 @@ NED, ``twist.linear.z`` = z_dot down positive, for regular control). A timer of 
 ``control_period_s`` on the node clock steps :class:`~spiral_avoid.core.supervisor.ResolutionSupervisor`
 at ``k = round(now / T_s)`` (after running the callbacks of the input messages already queued,
 with the velocity and heading stamped at or before ``t_k``, see :mod:`.input_history`): with the
-latest VPC output when it is fresh (stamp within
+newest VPC output stamped at or before ``t_k`` when it is fresh (stamp within
 ``vpc_output_max_age_s`` of ``t_k``) and not marked ``"fallback"``, otherwise without it, in which
 case the core falls back to regular control for that step (mode kept).
 
 Lock step with the VPC: the VPC node ticks on the same ``/clock`` update and needs a solve, so its
 output for step ``k`` usually arrives after this node's timer of ``k`` fired. While avoiding, the
-step therefore waits for the VPC output stamped ``t_k`` (velocity and heading are taken at the
-tick) and runs the moment it arrives, so the setpoint of step ``k`` uses the VPC output of step
-``k``, as the in-process pipeline does, whatever order the two timers fire in. If none arrives
-within ``vpc_output_wait_s`` of wall time (default half a control period), or the next tick comes
-first, the step runs with the freshest output there is, normally the previous step's (counted as
-``vpc_output_waits_expired``); ``vpc_output_wait_s = 0`` never waits. Published for each step,
-stamped ``t_k``:
+step therefore waits for the VPC output stamped ``t_k`` (velocity and heading are taken at the tick)
+and runs the moment it arrives (or is found queued when a timer runs first), so the setpoint of step
+``k`` uses the VPC output of step ``k``, as the in-process pipeline does, whatever order the two
+timers fire in. If none arrives within ``vpc_output_wait_s`` of wall time (default half a control
+period), or the next tick comes first, the step runs with the newest output stamped at or before
+``t_k``, normally the previous step's (counted as ``vpc_output_waits_expired``);
+``vpc_output_wait_s = 0`` never waits. Published for each step, stamped ``t_k``:
 
 - ``/setpoint/active`` (``sensor_msgs/JointState``): ``name`` ``["thrust", "yaw_rate"]``,
   ``position`` [F (N), Omega (rad/s)], ``header.frame_id`` = ``"vpc"`` when the VPC command is
@@ -221,21 +221,6 @@ class ResolutionSupervisorNode(Node):
         if v is not None:
             self.velocity_history.add(v[0], v)
 
-    @property
-    def vpc_output(self) -> VPCOutput | None:
-        """The newest VPC output received."""
-        return self.vpc_output_history.latest()
-
-    @property
-    def attitude(self) -> Attitude | None:
-        """The newest attitude received."""
-        return self.attitude_history.latest()
-
-    @property
-    def velocity(self) -> tuple[float, float] | None:
-        """The newest (stamp, z_dot) received."""
-        return self.velocity_history.latest()
-
     # --- supervision -----------------------------------------------------------------------------
 
     def on_tick(self) -> None:
@@ -248,6 +233,7 @@ class ResolutionSupervisorNode(Node):
     def on_wait_expired(self) -> None:
         """No VPC output for the waiting step in time: run it with what there is."""
         self.wait_timer.cancel()
+        take_pending(self.input_subscriptions)  # its output may be queued behind this timer (runs it)
         if self._pending is not None:
             self.health.count("vpc_output_waits_expired")
             self._run_pending()
@@ -265,10 +251,12 @@ class ResolutionSupervisorNode(Node):
     def _tick(self) -> None:
         now = now_s(self)
         k = round(now / self.period_s)
+        # Inputs before control, also when this node fell behind; a queued VPC output of the waiting step
+        # runs that step (on_vpc_output).
+        take_pending(self.input_subscriptions)
         if self._pending is not None:  # the previous step is still waiting: it cannot wait any longer
             self.health.count("vpc_output_waits_expired")
             self._run_pending()
-        take_pending(self.input_subscriptions)  # inputs before control, also when this node fell behind
         sup = self.supervisor
         if sup.k_d is None and self.k_d is not None and self.reference is not None and k >= self.k_d:
             sup.detect(self.k_d, self.reference.psi_kd)  # eq. (34): regular control for k < k_d

@@ -204,21 +204,6 @@ class VPCControllerNode(Node):
         if v is not None:
             self.velocity_history.add(v[0], v)
 
-    @property
-    def features(self) -> FeatureEstimate | None:
-        """The newest features received."""
-        return self.feature_history.latest()
-
-    @property
-    def attitude(self) -> Attitude | None:
-        """The newest attitude received."""
-        return self.attitude_history.latest()
-
-    @property
-    def velocity(self) -> tuple[float, float] | None:
-        """The newest (stamp, z_dot) received."""
-        return self.velocity_history.latest()
-
     # --- control ---------------------------------------------------------------------------------
 
     def on_tick(self) -> None:
