@@ -74,7 +74,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -262,8 +262,9 @@ class Graph:
         self.offboard_port = cfg.offboard_port or free_udp_port()
         self.children: dict[str, Child] = {}
         self.overrides_file = self.log_dir / "launch_overrides.yaml"
-        self.recording_behind: list[str] = []
-        """Sim topics the recorder had not written every message of when the graph was stopped."""
+        self.recording_behind: list[str] | None = None
+        """Sim topics the recorder had not written every message of when the graph was stopped (None:
+        not checked, because not recording or the run did not finish)."""
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -722,13 +723,13 @@ def recording_behind(sim: Mapping[str, str], recorder: Mapping[str, str]) -> lis
     return behind
 
 
-def wait_for_recording(mon: Monitor, timeout_s: float) -> list[str]:
+def wait_for_recording(mon: Monitor, timeout_s: float, stop: Callable[[], bool] = lambda: False) -> list[str]:
     """Spin ``mon`` until the recorder has written every message the sim published (at most ``timeout_s``
-    of wall time); returns the topics still behind (see :func:`recording_behind`)."""
+    of wall time, or until ``stop()``); returns the topics still behind (see :func:`recording_behind`)."""
     deadline = time.monotonic() + timeout_s
     while True:
         behind = recording_behind(mon.sim(), mon.diagnostics.get(RECORDER, {}))
-        if not behind or time.monotonic() >= deadline:
+        if not behind or time.monotonic() >= deadline or stop():
             return behind
         mon.spin(0.05)
 
@@ -794,8 +795,9 @@ def outcome_record(
     loops' own jitter reports, :data:`LOOP_KEYS`, over each node's life), ``encounter`` (the
     record), ``bag`` and ``replay_command`` (null unless recording; ``recorder_summary``: the
     recorder's last line; ``recording_complete``: the recorder had written every message the sim
-    published before the graph was stopped), ``plot`` (``path``, ``samples``, ``k_d``, ``k_s`` indices; null unless
-    plotting), the sim's counters and the plumbing.
+    published before the graph was stopped, null unless recording a run that finished), ``plot``
+    (``path``, ``samples``, ``k_d``, ``k_s`` indices; null unless plotting), the sim's counters and
+    the plumbing.
     """
     cfg = graph.cfg
     sim = mon.sim()
@@ -833,7 +835,7 @@ def outcome_record(
         "bag": None if cfg.record_dir is None else str(cfg.record_dir),
         "replay_command": cfg.replay_command,
         "recorder_summary": graph.recorder_summary(),
-        "recording_complete": None if cfg.record_dir is None else not graph.recording_behind,
+        "recording_complete": None if graph.recording_behind is None else not graph.recording_behind,
         "plot": None if plot is None else dict(plot),
         "encounter": cfg.encounter.to_dict(),
         "duration_s": cfg.fly_s,
@@ -1048,7 +1050,9 @@ def run_graph(
         # Late messages (final diagnostics, k_s) are already in; the recorder must have the sim's data of
         # the last instant too before the sim exits (a reliable writer's unacknowledged samples die with it).
         if status == "finished" and cfg.record_dir is not None:
-            graph.recording_behind = wait_for_recording(mon, RECORDER_DRAIN_S)
+            graph.recording_behind = wait_for_recording(
+                mon, RECORDER_DRAIN_S, stop=lambda: sigs.received is not None or bool(graph.dead())
+            )
             if graph.recording_behind:
                 print(f"spiral-avoid-launch: warning: after {RECORDER_DRAIN_S:g} s the recorder still lacked "
                       f"messages of {', '.join(graph.recording_behind)} (the bag misses them)", file=sys.stderr)

@@ -48,7 +48,6 @@ from typing import Any
 from spiral_avoid.bags.contract import BY_NAME, qos_from_profile
 from spiral_avoid.bags.schemas import SchemaError, msg_class, normalize_type
 from spiral_avoid.bags.writer import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD_S, BagWriteError, BagWriter, QosDict
-from spiral_avoid.nodes.common import SHUTDOWN_AFTER_SIGNAL_S, shutdown_follows
 
 NODE_NAME = "recorder"
 SUB_DEPTH = 100
@@ -249,6 +248,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from rclpy.utilities import ok, try_shutdown
+
+    from spiral_avoid.nodes.common import SHUTDOWN_AFTER_SIGNAL_S, shutdown_follows
 
     try:
         writer = BagWriter(args.out, chunk_size=args.chunk_size, flush_period_s=args.flush_period,
