@@ -228,6 +228,8 @@ class ResolutionSupervisorNode(Node):
         try:
             self._tick()
         except Exception as exc:  # the supervisor must survive anything
+            if not self.context.ok():  # shutting down: rclpy raised while taking a queued input
+                return
             self.health.drop("internal_error", f"supervisor tick failed: {type(exc).__name__}: {exc}")
 
     def on_wait_expired(self) -> None:

@@ -212,6 +212,8 @@ class VPCControllerNode(Node):
             self.loop_timing.tick(now_s(self), time.monotonic())
             self._tick()
         except Exception as exc:  # the control loop must survive anything
+            if not self.context.ok():  # shutting down: rclpy raised while taking a queued input
+                return
             self.health.drop("internal_error", f"control tick failed: {type(exc).__name__}: {exc}")
 
     def _tick(self) -> None:
