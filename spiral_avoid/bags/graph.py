@@ -69,7 +69,9 @@ class GraphResult:
     features: int
     problems: list[str] = field(default_factory=list)
     supervisor_waits_expired: int = 0
-    """Steps the supervisor flew with the previous step's VPC output (its ``vpc_output_waits_expired``)."""
+    """Steps the supervisor flew with the previous step's VPC output: its ``vpc_output_waits_expired``
+    counter as last reported on its 1 Hz ``/diagnostics`` (so a ``settle_s`` under 1 s may miss the
+    last second; the nodes are fresh for each replay, so the count is this replay's)."""
 
 
 def start_node_processes(*, overtaking: bool, params_files: Sequence[str] = ()) -> list[subprocess.Popen[bytes]]:
