@@ -82,6 +82,8 @@ from typing import IO, Any
 import numpy as np
 import yaml
 
+from spiral_avoid.core.errors import ParameterError
+from spiral_avoid.core.local_params import file_local_specs
 from spiral_avoid.core.params import load_params, params_dir
 from spiral_avoid.nodes.realtime import GRAPH_PRIORITIES
 from spiral_avoid.sim.closed_loop import FlightLog
@@ -1138,7 +1140,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not 0 <= domain <= 101:
         print("spiral-avoid-launch: --domain-id must lie in 0..101 (DDS port range)", file=sys.stderr)
         return 2
-    params = load_params([args.params_file]) if args.params_file is not None else load_params()
+    files = [args.params_file] if args.params_file is not None else None
+    try:
+        params = load_params(files, local=file_local_specs())
+    except ParameterError as exc:
+        print(f"spiral-avoid-launch: --params-file: {exc}", file=sys.stderr)
+        return 2
     enc = generate_encounter(args.encounter, args.seed, EncounterConfig.from_params(params["quadrotor_sim"]))
     if args.record is not None and args.record.exists():
         print(f"spiral-avoid-launch: --record {args.record}: already exists (the bag directory must be new)",

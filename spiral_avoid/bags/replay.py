@@ -58,6 +58,7 @@ from spiral_avoid.bags.report import (
 from spiral_avoid.bags.schemas import SchemaError, serialize
 from spiral_avoid.bags.writer import BagWriteError, BagWriter
 from spiral_avoid.core.errors import SpiralAvoidError
+from spiral_avoid.core.local_params import file_local_specs
 from spiral_avoid.core.params import load_params, params_dir
 from spiral_avoid.core.supervisor import Mode
 from spiral_avoid.nodes import topics
@@ -323,7 +324,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int, str | None]:
     """Replay per ``args``; returns (report, exit status, one-line error or None)."""
     mapping = parse_map(args.map)
     param_files = sorted(params_dir().glob("*.yaml")) + [Path(p) for p in args.params]
-    params = load_params(param_files)
+    params = load_params(param_files, local=file_local_specs())
     dt = float(params["vpc_controller"]["control_period_s"])
     bag = read_bag(args.bag)
     if not bag.messages:

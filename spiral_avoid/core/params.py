@@ -204,14 +204,19 @@ def load_params(
     *,
     schema: Mapping[str, Mapping[str, ParamSpec]] | None = None,
     overrides: Mapping[str, Mapping[str, Any]] | None = None,
+    local: Mapping[str, Mapping[str, ParamSpec]] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Load and validate parameter files; returns ``{node: {key: value}}`` with ``/**`` merged in.
 
     Every key must be known to the schema and every schema key must be given: an unknown key, a
     missing key, a wrong type or an out-of-range value raises :class:`ParameterError` naming the
     file, the node and the key. ``overrides`` (``{node: {key: value}}``) are applied last.
+    ``local`` (``{node: {key: spec}}``, e.g. :func:`spiral_avoid.core.local_params.file_local_specs`)
+    names the keys nodes declare themselves: a file may give them too (checked the same way, also
+    under ``/**`` for a key every node has), but they are not returned (the node reads them).
     """
     table = schema or SCHEMA
+    own = local or {}
     files = [Path(p) for p in paths] if paths is not None else sorted(params_dir().glob("*.yaml"))
     if not files:
         raise ParameterError("no parameter files given")
@@ -234,14 +239,19 @@ def load_params(
             values = body["ros__parameters"] or {}
             if not isinstance(values, dict):
                 raise ParameterError(f"{path}: '{node}.ros__parameters' must be a mapping")
-            if node != WILDCARD and node not in table:
-                raise ParameterError(f"{path}: unknown node '{node}' (known: {', '.join(sorted(table))})")
+            if node != WILDCARD and node not in table and node not in own:
+                known = ", ".join(sorted(set(table) | set(own)))
+                raise ParameterError(f"{path}: unknown node '{node}' (known: {known})")
             target = common if node == WILDCARD else nodes.setdefault(node, {})
             for key, value in values.items():
                 spec = COMMON.get(key) if node == WILDCARD else spec_for(node, key, table)
-                if spec is None:
+                if spec is not None and (node == WILDCARD or node in table):
+                    target[key] = validate_value(f"{path}: {node}", key, value, spec)
+                    continue
+                own_spec = _own_spec(own, node, key)
+                if own_spec is None:
                     raise ParameterError(f"{path}: unknown parameter '{key}' for node '{node}'")
-                target[key] = validate_value(f"{path}: {node}", key, value, spec)
+                validate_value(f"{path}: {node}", key, value, own_spec)
     for node, extra in (overrides or {}).items():
         if node not in table:
             raise ParameterError(f"override: unknown node '{node}'")
@@ -258,3 +268,12 @@ def load_params(
             raise ParameterError(f"node '{node}': missing parameter(s) {', '.join(missing)}")
         result[node] = merged
     return result
+
+
+def _own_spec(own: Mapping[str, Mapping[str, ParamSpec]], node: str, key: str) -> ParamSpec | None:
+    """The spec of ``key`` that ``node`` declares itself; for ``/**``, one only if every node declaring
+    ``key`` has the same spec."""
+    if node != WILDCARD:
+        return own.get(node, {}).get(key)
+    found = {id(specs[key]): specs[key] for specs in own.values() if key in specs}
+    return next(iter(found.values())) if len(found) == 1 else None

@@ -31,12 +31,11 @@ from sensor_msgs.msg import Imu, JointState
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.decision import Decision, DecisionConfig, decide
 from spiral_avoid.core.errors import InvalidInputError
-from spiral_avoid.core.params import ParamSpec
+from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import declare_node_params, run_node
 from spiral_avoid.nodes.conversions import (
-    DIAGNOSTICS_PERIOD_SPEC,
     AttitudeBuffer,
     InputSpec,
     NodeHealth,
@@ -50,6 +49,7 @@ from spiral_avoid.nodes.conversions import (
 )
 
 NODE_NAME = "avoidance_decision"
+LOCAL = LOCAL_SCHEMA[NODE_NAME]
 
 
 def decision_status(d: Decision, *, psi_kd: float, k_d_s: float, overtaking: bool) -> DiagnosticStatus:
@@ -86,23 +86,10 @@ class AvoidanceDecisionNode(Node):
         local = declare_local_params(
             self,
             {
-                "overtaking": (
-                    ParamSpec(
-                        "bool",
-                        doc="the intruder is being overtaken (qualitative size-rate cue); read at k_d",
-                        read_only=False,
-                    ),
-                    False,
-                ),
-                "attitude_max_age_s": (
-                    ParamSpec("float", 0.0, 10.0, "s", "max |attitude stamp - features stamp| for psi_kd"),
-                    0.2,
-                ),
-                "features_max_age_s": (
-                    ParamSpec("float", 0.0, 60.0, "s", "features older than this (node clock) are stale"),
-                    3.0 * image_period,
-                ),
-                "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
+                "overtaking": (LOCAL["overtaking"], False),
+                "attitude_max_age_s": (LOCAL["attitude_max_age_s"], 0.2),
+                "features_max_age_s": (LOCAL["features_max_age_s"], 3.0 * image_period),
+                "diagnostics_period_s": (LOCAL["diagnostics_period_s"], 1.0),
             },
         )
         self.attitude_max_age_s = float(local["attitude_max_age_s"])

@@ -28,6 +28,7 @@ from rclpy.parameter import Parameter
 from rclpy.utilities import try_shutdown
 
 from spiral_avoid.core.errors import ParameterError, SpiralAvoidError
+from spiral_avoid.core.local_params import TIMING_TRACE_DIR
 from spiral_avoid.core.params import COMMON, SCHEMA, ParamSpec, load_params, validate_value
 from spiral_avoid.nodes import realtime
 from spiral_avoid.nodes.realtime import RealtimeResult
@@ -105,7 +106,7 @@ def all_finite(*values: float) -> bool:
 
 
 TIMING_TRACE_PARAM = "timing_trace_dir"
-TIMING_TRACE_SPEC = ParamSpec("str", doc="write the control loop's instants as <dir>/<node>.csv ('' = off)")
+TIMING_TRACE_SPEC = TIMING_TRACE_DIR
 
 
 def declare_checked(node: Node, key: str, default: Any, spec: ParamSpec) -> Any:

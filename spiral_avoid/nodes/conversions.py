@@ -32,6 +32,7 @@ from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
+from spiral_avoid.core.local_params import DIAGNOSTICS_PERIOD
 from spiral_avoid.core.params import ParamSpec, ParamValue, validate_value
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.nodes import topics
@@ -346,7 +347,7 @@ def declare_local_params(node: Node, specs: Mapping[str, tuple[ParamSpec, ParamV
     return values
 
 
-DIAGNOSTICS_PERIOD_SPEC = ParamSpec("float", 0.01, 60.0, "s", "period of /diagnostics (wall clock)")
+DIAGNOSTICS_PERIOD_SPEC = DIAGNOSTICS_PERIOD
 
 
 # --- health and diagnostics -------------------------------------------------------------------------

@@ -39,12 +39,12 @@ from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.geometry import Mat3, derotate_bearing, rot_pitch, rot_roll, rot_yaw
-from spiral_avoid.core.params import ParamSpec, load_params
+from spiral_avoid.core.local_params import LOCAL_SCHEMA
+from spiral_avoid.core.params import load_params
 from spiral_avoid.core.rates import FeatureRateFilter, RateFilterConfig
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import declare_node_params, run_node, stamp_to_s
 from spiral_avoid.nodes.conversions import (
-    DIAGNOSTICS_PERIOD_SPEC,
     AttitudeBuffer,
     InputSpec,
     NodeHealth,
@@ -57,6 +57,7 @@ from spiral_avoid.nodes.conversions import (
 from spiral_avoid.nodes.input_history import take_pending
 
 NODE_NAME = "feature_ingest"
+LOCAL = LOCAL_SCHEMA[NODE_NAME]
 
 
 def mount_matrix(roll: float, pitch: float, yaw: float) -> Mat3:
@@ -75,19 +76,10 @@ class FeatureIngestNode(Node):
         local = declare_local_params(
             self,
             {
-                "attitude_max_age_s": (
-                    ParamSpec("float", 0.0, 10.0, "s", "max |attitude stamp - bearing stamp| for pairing"),
-                    0.2,
-                ),
-                "bearing_max_age_s": (
-                    ParamSpec("float", 0.0, 60.0, "s", "bearings older than this (node clock) are stale"),
-                    5.0 * image_period,
-                ),
-                "camera_mount_rpy_rad": (
-                    ParamSpec("float_list", -math.pi, math.pi, "rad", "camera->body mount roll, pitch, yaw", True, 3),
-                    mount_default,
-                ),
-                "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
+                "attitude_max_age_s": (LOCAL["attitude_max_age_s"], 0.2),
+                "bearing_max_age_s": (LOCAL["bearing_max_age_s"], 5.0 * image_period),
+                "camera_mount_rpy_rad": (LOCAL["camera_mount_rpy_rad"], mount_default),
+                "diagnostics_period_s": (LOCAL["diagnostics_period_s"], 1.0),
             },
         )
         self.attitude_max_age_s = float(local["attitude_max_age_s"])

@@ -64,7 +64,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.core.errors import InvalidInputError
-from spiral_avoid.core.params import COMMON, SCHEMA, ParamSpec, load_params
+from spiral_avoid.core.local_params import (
+    LOCAL_SCHEMA,
+    REGULAR_CONTROL,
+    REGULAR_SUPERVISOR_KEYS,
+    REGULAR_VPC_KEYS,
+)
+from spiral_avoid.core.params import COMMON, ParamSpec, load_params
 from spiral_avoid.core.supervisor import RegularController, SupervisorConfig
 from spiral_avoid.mavlink.client import (
     ClientUpdate,
@@ -78,7 +84,6 @@ from spiral_avoid.mavlink.codec import DEFAULT_THRUST_FULL_SCALE_N, Attitude, Lo
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, run_node, stamp_to_s
 from spiral_avoid.nodes.conversions import (
-    DIAGNOSTICS_PERIOD_SPEC,
     InputSpec,
     NodeHealth,
     declare_local_params,
@@ -89,12 +94,11 @@ from spiral_avoid.nodes.conversions import (
 )
 
 NODE_NAME = "mavlink_bridge"
+LOCAL = LOCAL_SCHEMA[NODE_NAME]
 GAP_FILL_PERIODS = 1.5
 """The timer re-sends the latest setpoint only after this many control periods without a send."""
 
 
-REGULAR_VPC_KEYS = ("thrust_min_n", "thrust_max_n", "yaw_rate_cmd_max_radps")
-"""``vpc_controller`` bounds that regular control uses too."""
 
 
 def declare_regular_control(node: Node, common: Mapping[str, Any]) -> SupervisorConfig:
@@ -107,13 +111,12 @@ def declare_regular_control(node: Node, common: Mapping[str, Any]) -> Supervisor
     """
     p = load_params()
     sup_d, vpc_d = p["resolution_supervisor"], p["vpc_controller"]
-    sup_keys = [k for k in SCHEMA["resolution_supervisor"] if k not in ("lambda", "epsilon")]
-    vpc_keys = [k for k in REGULAR_VPC_KEYS if k in SCHEMA["vpc_controller"]]
+    sup_keys, vpc_keys = REGULAR_SUPERVISOR_KEYS, REGULAR_VPC_KEYS
     values = declare_local_params(
         node,
         {
-            **{k: (SCHEMA["resolution_supervisor"][k], sup_d[k]) for k in sup_keys},
-            **{k: (SCHEMA["vpc_controller"][k], vpc_d[k]) for k in vpc_keys},
+            **{k: (REGULAR_CONTROL[k], sup_d[k]) for k in sup_keys},
+            **{k: (REGULAR_CONTROL[k], vpc_d[k]) for k in vpc_keys},
         },
     )
     if float(values["thrust_min_n"]) >= float(values["thrust_max_n"]):
@@ -128,36 +131,20 @@ def bridge_param_specs() -> dict[str, tuple[ParamSpec, Any]]:
     p = load_params()
     sup = p["resolution_supervisor"]
     period = float(sup["control_period_s"])
-    return {
-        **{key: (spec, sup[key]) for key, spec in COMMON.items()},
-        "listen_host": (ParamSpec("str", doc="address the offboard client binds"), "127.0.0.1"),
-        "listen_port": (
-            ParamSpec("int", 0, 65535, "", "UDP port the autopilot sends to (PX4 SITL: 14540; 0 = ephemeral)"),
-            14540,
-        ),
-        "target_system": (ParamSpec("int", 1, 255, "", "MAVLink system id of the autopilot"), 1),
-        "thrust_full_scale_n": (
-            ParamSpec("float", 0.1, 1e3, "N", "thrust sent as normalised thrust 1.0"),
-            DEFAULT_THRUST_FULL_SCALE_N,
-        ),
-        "max_command_age_s": (
-            ParamSpec("float", 1e-3, 10.0, "s", "setpoints older than this (stamp vs node clock) are never forwarded"),
-            3.0 * period,
-        ),
-        "link_timeout_s": (ParamSpec("float", 0.05, 60.0, "s", "heartbeat silence after which the link is LOST"), 3.0),
-        "arm": (ParamSpec("bool", doc="arm the vehicle as part of the offboard handshake"), True),
-        "reengage_offboard": (
-            ParamSpec(
-                "bool", doc="request OFFBOARD again after the vehicle left it (e.g. failsafe), once setpoints are fresh"
-            ),
-            True,
-        ),
-        "handshake_retry_s": (
-            ParamSpec("float", 0.0, 600.0, "s", "wait before retrying a rejected or timed-out offboard handshake"),
-            2.0,
-        ),
-        "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
+    defaults: dict[str, Any] = {
+        **{key: sup[key] for key in COMMON},
+        "listen_host": "127.0.0.1",
+        "listen_port": 14540,
+        "target_system": 1,
+        "thrust_full_scale_n": DEFAULT_THRUST_FULL_SCALE_N,
+        "max_command_age_s": 3.0 * period,
+        "link_timeout_s": 3.0,
+        "arm": True,
+        "reengage_offboard": True,
+        "handshake_retry_s": 2.0,
+        "diagnostics_period_s": 1.0,
     }
+    return {key: (LOCAL[key], value) for key, value in defaults.items()}
 
 
 def parse_setpoint(msg: JointState) -> tuple[float, float, float]:

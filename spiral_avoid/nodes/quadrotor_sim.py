@@ -81,6 +81,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, String
 
 from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.params import ParamSpec
 from spiral_avoid.core.supervisor import RegularController, SupervisorConfig
 from spiral_avoid.mavlink.autopilot import OffboardAutopilot
@@ -89,7 +90,6 @@ from spiral_avoid.mavlink.sitl import SitlMavlinkServer
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
 from spiral_avoid.nodes.conversions import (
-    DIAGNOSTICS_PERIOD_SPEC,
     NodeHealth,
     declare_local_params,
     logger,
@@ -124,57 +124,30 @@ class Phase(enum.StrEnum):
     FINISHED = "finished"
 
 
-def _port_spec(doc: str) -> ParamSpec:
-    return ParamSpec("int", 0, 65535, "", doc)
-
-
-LOCAL_PARAMS: dict[str, tuple[ParamSpec, Any]] = {
-    "encounter_kind": (
-        ParamSpec("str", doc="collision | non-collision | random (ignored with encounter_json)"),
-        "collision",
-    ),
-    "seed": (ParamSpec("int", 0, 2**63 - 1, "", "encounter seed: geometry, plant and camera noise"), 0),
-    "encounter_json": (ParamSpec("str", doc="exact encounter record (Encounter.to_json); overrides kind/seed"), ""),
-    "real_time_factor": (ParamSpec("float", 1e-3, 1e3, "", "sim seconds per wall second (> 1 runs faster)"), 1.0),
-    "duration_s": (ParamSpec("float", 0.0, 1e6, "s", "encounter time to fly; 0 = run until stopped"), 0.0),
-    "offboard_local_port": (_port_spec("UDP port the offboard link binds (PX4 SITL: 14580; 0 = ephemeral)"), 14580),
-    "offboard_remote_port": (_port_spec("UDP port the offboard API listens on (PX4 SITL: 14540)"), 14540),
-    "gcs_local_port": (_port_spec("UDP port the GCS link binds (PX4 SITL: 18570; 0 = ephemeral)"), 18570),
-    "gcs_remote_port": (_port_spec("UDP port a ground station listens on (QGC: 14550; 0 = no GCS link)"), 14550),
-    "thrust_full_scale_n": (
-        ParamSpec("float", 0.1, 1e3, "N", "thrust of a normalised SET_ATTITUDE_TARGET thrust 1"),
-        DEFAULT_THRUST_FULL_SCALE_N,
-    ),
-    "com_of_loss_t_s": (
-        ParamSpec("float", 0.01, 60.0, "s", "PX4 COM_OF_LOSS_T: offboard loss -> HOLD (sim time)"),
-        1.0,
-    ),
-    "telemetry_rate_hz": (
-        ParamSpec("float", 0.1, 1e3, "Hz", "ATTITUDE / LOCAL_POSITION_NED rate (at most once per step, sim time)"),
-        50.0,
-    ),
-    "wait_for_offboard": (
-        ParamSpec("bool", doc="start the encounter only once the autopilot is armed in OFFBOARD"),
-        True,
-    ),
-    "wait_for_nodes": (
-        ParamSpec("str", doc="comma-separated node names that must report on /diagnostics before sim time starts"),
-        "",
-    ),
-    "startup_timeout_s": (
-        ParamSpec("float", 0.0, 1e4, "s", "wall time after which the sim starts anyway (0 = wait forever)"),
-        30.0,
-    ),
-    "preroll_settle_s": (
-        ParamSpec("float", 0.0, 60.0, "s", "sim time between OFFBOARD engaging and the encounter start"),
-        0.5,
-    ),
-    "clock_delay_fraction": (
-        ParamSpec("float", 0.0, 0.9, "", "fraction of a wall step from an instant's scheduled start to its /clock"),
-        0.4,
-    ),
-    "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
+_LOCAL_DEFAULTS: dict[str, Any] = {
+    "encounter_kind": "collision",
+    "seed": 0,
+    "encounter_json": "",
+    "real_time_factor": 1.0,
+    "duration_s": 0.0,
+    "offboard_local_port": 14580,
+    "offboard_remote_port": 14540,
+    "gcs_local_port": 18570,
+    "gcs_remote_port": 14550,
+    "thrust_full_scale_n": DEFAULT_THRUST_FULL_SCALE_N,
+    "com_of_loss_t_s": 1.0,
+    "telemetry_rate_hz": 50.0,
+    "wait_for_offboard": True,
+    "wait_for_nodes": "",
+    "startup_timeout_s": 30.0,
+    "preroll_settle_s": 0.5,
+    "clock_delay_fraction": 0.4,
+    "diagnostics_period_s": 1.0,
 }
+LOCAL_PARAMS: dict[str, tuple[ParamSpec, Any]] = {
+    key: (LOCAL_SCHEMA[NODE_NAME][key], value) for key, value in _LOCAL_DEFAULTS.items()
+}
+"""The simulator's own parameters (specs in :mod:`spiral_avoid.core.local_params`) with their defaults."""
 
 
 def clock_due_after_data(step_at: float, data_out_at: float, clock_delay_s: float) -> tuple[float, bool]:

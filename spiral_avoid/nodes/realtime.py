@@ -28,10 +28,10 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from spiral_avoid.core.params import ParamSpec
+from spiral_avoid.core.local_params import REALTIME_PRIORITY
 
 PARAM = "realtime_priority"
-SPEC = ParamSpec("int", 0, 98, "", "SCHED_FIFO priority of every thread of the node (0 = normal scheduling)")
+SPEC = REALTIME_PRIORITY
 """The parameter every node declares (read-only: scheduling is set once, at start-up)."""
 
 GRAPH_PRIORITIES: dict[str, int] = {

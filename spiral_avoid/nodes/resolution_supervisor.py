@@ -52,12 +52,12 @@ from std_msgs.msg import Float64, String
 
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError
-from spiral_avoid.core.params import SCHEMA, ParamSpec, load_params
+from spiral_avoid.core.local_params import LOCAL_SCHEMA, SUPERVISOR_VPC_KEYS
+from spiral_avoid.core.params import load_params
 from spiral_avoid.core.supervisor import Mode, ResolutionSupervisor, SupervisorConfig, SupervisorOutput
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
 from spiral_avoid.nodes.conversions import (
-    DIAGNOSTICS_PERIOD_SPEC,
     Attitude,
     InputSpec,
     NodeHealth,
@@ -76,7 +76,8 @@ from spiral_avoid.nodes.conversions import (
 from spiral_avoid.nodes.input_history import StampedHistory, take_pending
 
 NODE_NAME = "resolution_supervisor"
-VPC_KEYS = ("q_weights", "thrust_min_n", "thrust_max_n", "yaw_rate_cmd_max_radps")
+LOCAL = LOCAL_SCHEMA[NODE_NAME]
+VPC_KEYS = SUPERVISOR_VPC_KEYS
 SOURCE_VPC = "vpc"
 SOURCE_REGULAR = "regular"
 
@@ -102,27 +103,12 @@ class ResolutionSupervisorNode(Node):
         local = declare_local_params(
             self,
             {
-                **{key: (SCHEMA["vpc_controller"][key], vpc_defaults[key]) for key in VPC_KEYS},
-                "vpc_output_max_age_s": (
-                    ParamSpec("float", 0.0, 10.0, "s", "VPC outputs older than this (node clock) are not used"),
-                    3.0 * self.period_s,
-                ),
-                "attitude_max_age_s": (
-                    ParamSpec("float", 0.0, 10.0, "s", "older attitude is not used by regular control's heading hold"),
-                    0.1,
-                ),
-                "velocity_max_age_s": (
-                    ParamSpec("float", 0.0, 10.0, "s", "older velocity is not used by regular control"),
-                    0.1,
-                ),
-                "vpc_output_wait_s": (
-                    ParamSpec(
-                        "float", 0.0, 1.0, "s",
-                        "wall time a step while avoiding waits for the VPC output of the same step (0 = never)",
-                    ),
-                    0.5 * self.period_s,
-                ),
-                "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
+                **{key: (LOCAL[key], vpc_defaults[key]) for key in VPC_KEYS},
+                "vpc_output_max_age_s": (LOCAL["vpc_output_max_age_s"], 3.0 * self.period_s),
+                "attitude_max_age_s": (LOCAL["attitude_max_age_s"], 0.1),
+                "velocity_max_age_s": (LOCAL["velocity_max_age_s"], 0.1),
+                "vpc_output_wait_s": (LOCAL["vpc_output_wait_s"], 0.5 * self.period_s),
+                "diagnostics_period_s": (LOCAL["diagnostics_period_s"], 1.0),
             },
         )
         self.vpc_params = {key: local[key] for key in VPC_KEYS}

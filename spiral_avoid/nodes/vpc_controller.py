@@ -57,14 +57,13 @@ from std_msgs.msg import Float64
 
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError
-from spiral_avoid.core.params import ParamSpec
+from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.vpc import SphericalVPC, VPCResult
 from spiral_avoid.core.vpc_model import VPCConfig, paper_cost
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import declare_node_params, run_node
 from spiral_avoid.nodes.conversions import (
-    DIAGNOSTICS_PERIOD_SPEC,
     FALLBACK_FRAME,
     Attitude,
     InputSpec,
@@ -84,6 +83,7 @@ from spiral_avoid.nodes.conversions import (
 from spiral_avoid.nodes.input_history import StampedHistory, take_pending
 
 NODE_NAME = "vpc_controller"
+LOCAL = LOCAL_SCHEMA[NODE_NAME]
 SOLVE_TIME_WINDOW = 400  # solves kept for the min/median/max in /diagnostics (10 s at 40 Hz)
 
 
@@ -105,15 +105,9 @@ class VPCControllerNode(Node):
         local = declare_local_params(
             self,
             {
-                "features_max_age_s": (
-                    ParamSpec("float", 0.0, 60.0, "s", "features older than this (node clock) stop the output"),
-                    2.0 * image_period,
-                ),
-                "state_max_age_s": (
-                    ParamSpec("float", 0.0, 60.0, "s", "attitude/velocity older than this stop the output"),
-                    0.1,
-                ),
-                "diagnostics_period_s": (DIAGNOSTICS_PERIOD_SPEC, 1.0),
+                "features_max_age_s": (LOCAL["features_max_age_s"], 2.0 * image_period),
+                "state_max_age_s": (LOCAL["state_max_age_s"], 0.1),
+                "diagnostics_period_s": (LOCAL["diagnostics_period_s"], 1.0),
             },
         )
         self.features_max_age_s = float(local["features_max_age_s"])
