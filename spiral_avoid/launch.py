@@ -1144,7 +1144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         params = load_params(files, local=file_local_specs())
     except ParameterError as exc:
-        print(f"spiral-avoid-launch: --params-file: {exc}", file=sys.stderr)
+        print(f"spiral-avoid-launch: {'--params-file: ' if files else ''}{exc}", file=sys.stderr)
         return 2
     enc = generate_encounter(args.encounter, args.seed, EncounterConfig.from_params(params["quadrotor_sim"]))
     if args.record is not None and args.record.exists():

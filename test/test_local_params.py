@@ -72,11 +72,12 @@ def _file(tmp_path: Path, doc: dict[str, Any]) -> list[Path]:
         ({"resolution_supervisor": {"vpc_output_wait_s": 2.0}}, "vpc_output_wait_s"),  # out of range
         ({"mavlink_bridge": {"listen_port": "x"}}, "listen_port"),  # wrong type
         ({"vpc_controller": {"vpc_output_wait_s": 0.1}}, "unknown parameter 'vpc_output_wait_s'"),  # wrong node
-        ({"/**": {"attitude_max_age_s": 0.1}}, "unknown parameter 'attitude_max_age_s'"),  # differs per node
+        ({"/**": {"attitude_max_age_s": 0.1}}, "'attitude_max_age_s' is not one every node has"),  # per node
+        ({"/**": {"thrust_min_n": 5.0}}, "'thrust_min_n' is not one every node has"),  # a shared key of one node
         ({"no_such_node": {"x": 1}}, "unknown node 'no_such_node'"),
     ],
     ids=["supervisor-wait", "bridge", "wildcard", "sim-regular", "out-of-range", "wrong-type", "wrong-node",
-         "wildcard-ambiguous", "unknown-node"],
+         "wildcard-per-node", "wildcard-shared-key", "unknown-node"],
 )
 def test_a_parameter_file_may_give_node_local_keys_and_they_are_checked(
         tmp_path: Path, doc: dict[str, Any], error: str | None) -> None:
@@ -124,3 +125,31 @@ def test_the_nodes_take_the_table_defaults_from_a_file_too() -> None:
             assert node.vpc_output_wait_s == 0.07
         finally:
             node.destroy_node()
+
+
+def test_node_local_keys_names_the_keys_of_a_file_outside_the_shared_schema(tmp_path: Path) -> None:
+    from spiral_avoid.core.local_params import node_local_keys
+
+    files = _file(tmp_path, {"resolution_supervisor": {"vpc_output_wait_s": 0.1, "epsilon": 0.2},
+                             "/**": {"use_sim_time": True, "mass_kg": 0.66}, "mavlink_bridge": {"arm": False}})
+    assert sorted(node_local_keys(files)) == ["/**.use_sim_time", "mavlink_bridge.arm",
+                                              "resolution_supervisor.vpc_output_wait_s"]
+
+
+def test_offline_replay_reports_the_node_local_keys_it_did_not_use(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from bag_fixtures import flight_bag
+
+    from spiral_avoid.bags.replay import main as replay_main
+
+    flight_bag(tmp_path / "bag", duration_s=2.0)
+    extra = tmp_path / "p.yaml"
+    extra.write_text("resolution_supervisor:\n  ros__parameters:\n    vpc_output_wait_s: 0.05\n")
+    code = replay_main([str(tmp_path / "bag"), "--no-bag", "--params", str(extra),
+                        "--report", str(tmp_path / "r.json")])
+    capsys.readouterr()
+    assert code == 0
+    problems = json.loads((tmp_path / "r.json").read_text())["problems"]
+    assert any("not used" in p and "resolution_supervisor.vpc_output_wait_s" in p for p in problems), problems

@@ -58,7 +58,7 @@ from spiral_avoid.bags.report import (
 from spiral_avoid.bags.schemas import SchemaError, serialize
 from spiral_avoid.bags.writer import BagWriteError, BagWriter
 from spiral_avoid.core.errors import SpiralAvoidError
-from spiral_avoid.core.local_params import file_local_specs
+from spiral_avoid.core.local_params import file_local_specs, node_local_keys
 from spiral_avoid.core.params import load_params, params_dir
 from spiral_avoid.core.supervisor import Mode
 from spiral_avoid.nodes import topics
@@ -336,6 +336,10 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int, str | None]:
     overtaking = overtaking_choice(args.overtaking, recorded)
     problems = list(bag.problems) + inputs.problems
     if args.mode == "offline":
+        unused = node_local_keys(args.params)
+        if unused:
+            problems.append(f"offline replay runs the core stages with the shared parameters only; "
+                            f"not used (they configure the nodes, --mode graph): {', '.join(unused)}")
         res = replay_offline(inputs, params, overtaking=overtaking)
         replayed = replayed_outputs(res)
         outputs = offline_outputs(res)

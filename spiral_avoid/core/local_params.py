@@ -12,6 +12,10 @@ really declares. Pure Python: no rclpy.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
+from pathlib import Path
+
+import yaml
 
 from spiral_avoid.core.params import COMMON, SCHEMA, ParamSpec
 
@@ -147,3 +151,16 @@ def file_local_specs() -> dict[str, dict[str, ParamSpec]]:
     """What a parameter file may give besides :data:`SCHEMA`, per node: the node's own keys, the run-time
     keys and ``use_sim_time`` (for :func:`~spiral_avoid.core.params.load_params`'s ``local``)."""
     return {node: {"use_sim_time": USE_SIM_TIME, **RUNTIME, **specs} for node, specs in LOCAL_SCHEMA.items()}
+
+
+def node_local_keys(paths: Iterable[Path | str]) -> list[str]:
+    """``node.key`` (``/**.key``) of each key the parameter files give that is a node's own, not one of
+    the shared schema's; the files must have passed :func:`~spiral_avoid.core.params.load_params`."""
+    found: list[str] = []
+    for path in paths:
+        doc = yaml.safe_load(Path(path).read_text()) or {}
+        for node, body in doc.items():
+            for key in (body or {}).get("ros__parameters") or {}:
+                if key not in COMMON and key not in SCHEMA.get(node, {}):
+                    found.append(f"{node}.{key}")
+    return found

@@ -212,8 +212,8 @@ def load_params(
     missing key, a wrong type or an out-of-range value raises :class:`ParameterError` naming the
     file, the node and the key. ``overrides`` (``{node: {key: value}}``) are applied last.
     ``local`` (``{node: {key: spec}}``, e.g. :func:`spiral_avoid.core.local_params.file_local_specs`)
-    names the keys nodes declare themselves: a file may give them too (checked the same way, also
-    under ``/**`` for a key every node has), but they are not returned (the node reads them).
+    names the keys nodes declare themselves: a file may give them too (checked the same way; under
+    ``/**`` only a key every node declares alike), but they are not returned (the node reads them).
     """
     table = schema or SCHEMA
     own = local or {}
@@ -249,6 +249,9 @@ def load_params(
                     target[key] = validate_value(f"{path}: {node}", key, value, spec)
                     continue
                 own_spec = _own_spec(own, node, key)
+                if own_spec is None and node == WILDCARD and own and any(key in t for t in own.values()):
+                    raise ParameterError(f"{path}: parameter '{key}' is not one every node has: give it under "
+                                         "the section of the node(s) it is for, not '/**'")
                 if own_spec is None:
                     raise ParameterError(f"{path}: unknown parameter '{key}' for node '{node}'")
                 validate_value(f"{path}: {node}", key, value, own_spec)
@@ -271,9 +274,10 @@ def load_params(
 
 
 def _own_spec(own: Mapping[str, Mapping[str, ParamSpec]], node: str, key: str) -> ParamSpec | None:
-    """The spec of ``key`` that ``node`` declares itself; for ``/**``, one only if every node declaring
-    ``key`` has the same spec."""
+    """The spec of ``key`` that ``node`` declares itself; for ``/**``, one only if every node declares
+    ``key`` with the same spec (``use_sim_time``, the run-time keys, ``diagnostics_period_s``)."""
     if node != WILDCARD:
         return own.get(node, {}).get(key)
-    found = {id(specs[key]): specs[key] for specs in own.values() if key in specs}
-    return next(iter(found.values())) if len(found) == 1 else None
+    specs = [table.get(key) for table in own.values()]
+    first = specs[0] if specs else None
+    return first if first is not None and all(s == first for s in specs) else None

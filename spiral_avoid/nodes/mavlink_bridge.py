@@ -99,8 +99,6 @@ GAP_FILL_PERIODS = 1.5
 """The timer re-sends the latest setpoint only after this many control periods without a send."""
 
 
-
-
 def declare_regular_control(node: Node, common: Mapping[str, Any]) -> SupervisorConfig:
     """Declare the regular-control constants on ``node`` and return the supervisor config they make.
 
