@@ -28,7 +28,7 @@ from rclpy.parameter import Parameter
 from rclpy.utilities import try_shutdown
 
 from spiral_avoid.core.errors import ParameterError, SpiralAvoidError
-from spiral_avoid.core.local_params import TIMING_TRACE_DIR
+from spiral_avoid.core.local_params import RUNTIME
 from spiral_avoid.core.params import COMMON, SCHEMA, ParamSpec, load_params, validate_value
 from spiral_avoid.nodes import realtime
 from spiral_avoid.nodes.realtime import RealtimeResult
@@ -106,7 +106,6 @@ def all_finite(*values: float) -> bool:
 
 
 TIMING_TRACE_PARAM = "timing_trace_dir"
-TIMING_TRACE_SPEC = TIMING_TRACE_DIR
 
 
 def declare_checked(node: Node, key: str, default: Any, spec: ParamSpec) -> Any:
@@ -131,8 +130,8 @@ def schedule_node(node: Node) -> RealtimeResult:
     ``/diagnostics`` (``scheduling``). ``timing_trace_dir``: the node's loop timing (if it times one)
     also writes its trace there. A value out of range raises :class:`NodeConfigError`.
     """
-    priority = int(declare_checked(node, realtime.PARAM, 0, realtime.SPEC))
-    trace_dir = str(declare_checked(node, TIMING_TRACE_PARAM, "", TIMING_TRACE_SPEC))
+    priority = int(declare_checked(node, realtime.PARAM, 0, RUNTIME[realtime.PARAM]))
+    trace_dir = str(declare_checked(node, TIMING_TRACE_PARAM, "", RUNTIME[TIMING_TRACE_PARAM]))
     health = getattr(node, "health", None)
     loop = getattr(health, "loop", None)
     if trace_dir and loop is not None:

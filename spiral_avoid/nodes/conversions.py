@@ -32,7 +32,6 @@ from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
-from spiral_avoid.core.local_params import DIAGNOSTICS_PERIOD
 from spiral_avoid.core.params import ParamSpec, ParamValue, validate_value
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.nodes import topics
@@ -345,9 +344,6 @@ def declare_local_params(node: Node, specs: Mapping[str, tuple[ParamSpec, ParamV
 
     node.add_on_set_parameters_callback(on_set)
     return values
-
-
-DIAGNOSTICS_PERIOD_SPEC = DIAGNOSTICS_PERIOD
 
 
 # --- health and diagnostics -------------------------------------------------------------------------

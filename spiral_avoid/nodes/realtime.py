@@ -28,11 +28,9 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from spiral_avoid.core.local_params import REALTIME_PRIORITY
-
 PARAM = "realtime_priority"
-SPEC = REALTIME_PRIORITY
-"""The parameter every node declares (read-only: scheduling is set once, at start-up)."""
+"""The parameter every node declares (read-only: scheduling is set once, at start-up; its spec is
+:data:`spiral_avoid.core.local_params.REALTIME_PRIORITY`)."""
 
 GRAPH_PRIORITIES: dict[str, int] = {
     "quadrotor_sim": 30,

@@ -77,7 +77,6 @@ from spiral_avoid.nodes.input_history import StampedHistory, take_pending
 
 NODE_NAME = "resolution_supervisor"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
-VPC_KEYS = SUPERVISOR_VPC_KEYS
 SOURCE_VPC = "vpc"
 SOURCE_REGULAR = "regular"
 
@@ -103,7 +102,7 @@ class ResolutionSupervisorNode(Node):
         local = declare_local_params(
             self,
             {
-                **{key: (LOCAL[key], vpc_defaults[key]) for key in VPC_KEYS},
+                **{key: (LOCAL[key], vpc_defaults[key]) for key in SUPERVISOR_VPC_KEYS},
                 "vpc_output_max_age_s": (LOCAL["vpc_output_max_age_s"], 3.0 * self.period_s),
                 "attitude_max_age_s": (LOCAL["attitude_max_age_s"], 0.1),
                 "velocity_max_age_s": (LOCAL["velocity_max_age_s"], 0.1),
@@ -111,7 +110,7 @@ class ResolutionSupervisorNode(Node):
                 "diagnostics_period_s": (LOCAL["diagnostics_period_s"], 1.0),
             },
         )
-        self.vpc_params = {key: local[key] for key in VPC_KEYS}
+        self.vpc_params = {key: local[key] for key in SUPERVISOR_VPC_KEYS}
         if float(local["thrust_min_n"]) >= float(local["thrust_max_n"]):
             raise NodeConfigError(f"{NODE_NAME}: 'thrust_min_n' must be < 'thrust_max_n'")
         self.vpc_output_max_age_s = float(local["vpc_output_max_age_s"])
@@ -270,7 +269,8 @@ class ResolutionSupervisorNode(Node):
         self._step(tick)
 
     def _step(self, tick: _Tick) -> None:
-        """Step the supervisor for ``tick`` with the freshest VPC output; publish the setpoint of ``t_k``."""
+        """Step the supervisor for ``tick`` with the newest VPC output stamped at or before ``t_k``; publish the
+        setpoint of ``t_k``."""
         sup = self.supervisor
         k, now, z_dot, psi = tick.k, tick.t, tick.z_dot, tick.psi
         out = self.vpc_output_history.at(now)
