@@ -85,11 +85,12 @@ class AvoidanceDecisionNode(Node):
         image_period = float(self.params["image_period_s"])
         local = declare_local_params(
             self,
+            LOCAL,
             {
-                "overtaking": (LOCAL["overtaking"], False),
-                "attitude_max_age_s": (LOCAL["attitude_max_age_s"], 0.2),
-                "features_max_age_s": (LOCAL["features_max_age_s"], 3.0 * image_period),
-                "diagnostics_period_s": (LOCAL["diagnostics_period_s"], 1.0),
+                "overtaking": False,
+                "attitude_max_age_s": 0.2,
+                "features_max_age_s": 3.0 * image_period,
+                "diagnostics_period_s": 1.0,
             },
         )
         self.attitude_max_age_s = float(local["attitude_max_age_s"])

@@ -319,14 +319,20 @@ def parse_vpc_output(msg: JointState) -> VPCOutput:
 # --- parameters beyond the core schema --------------------------------------------------------------
 
 
-def declare_local_params(node: Node, specs: Mapping[str, tuple[ParamSpec, ParamValue]]) -> dict[str, Any]:
+def declare_local_params(
+    node: Node, table: Mapping[str, ParamSpec], defaults: Mapping[str, ParamValue]
+) -> dict[str, Any]:
     """Declare node-local parameters (not in the shared YAML) with descriptors and validated defaults.
 
-    ``specs`` maps each name to ``(spec, default)``. Raises :class:`NodeConfigError` naming the key
-    when an override has the wrong type or range; later sets are validated the same way.
+    ``defaults`` maps each name to its default, ``table`` (normally the node's
+    :data:`~spiral_avoid.core.local_params.LOCAL_SCHEMA` section) names to specs. Raises
+    :class:`NodeConfigError` naming the key when an override has the wrong type or range; later sets
+    are validated the same way.
     """
+    specs = {key: table[key] for key in defaults}
     values: dict[str, Any] = {}
-    for key, (spec, default) in specs.items():
+    for key, default in defaults.items():
+        spec = specs[key]
         try:
             param = node.declare_parameter(key, default, descriptor(key, spec))
             values[key] = validate_value(node.get_name(), key, param.value, spec)
@@ -337,7 +343,7 @@ def declare_local_params(node: Node, specs: Mapping[str, tuple[ParamSpec, ParamV
         for p in params:
             if p.name in specs:
                 try:
-                    validate_value("set_parameters", p.name, p.value, specs[p.name][0])
+                    validate_value("set_parameters", p.name, p.value, specs[p.name])
                 except ParameterError as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)

@@ -75,11 +75,12 @@ class FeatureIngestNode(Node):
         mount_default = [float(v) for v in load_params()["quadrotor_sim"]["camera_mount_rpy_rad"]]
         local = declare_local_params(
             self,
+            LOCAL,
             {
-                "attitude_max_age_s": (LOCAL["attitude_max_age_s"], 0.2),
-                "bearing_max_age_s": (LOCAL["bearing_max_age_s"], 5.0 * image_period),
-                "camera_mount_rpy_rad": (LOCAL["camera_mount_rpy_rad"], mount_default),
-                "diagnostics_period_s": (LOCAL["diagnostics_period_s"], 1.0),
+                "attitude_max_age_s": 0.2,
+                "bearing_max_age_s": 5.0 * image_period,
+                "camera_mount_rpy_rad": mount_default,
+                "diagnostics_period_s": 1.0,
             },
         )
         self.attitude_max_age_s = float(local["attitude_max_age_s"])

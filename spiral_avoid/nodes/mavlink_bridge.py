@@ -70,7 +70,7 @@ from spiral_avoid.core.local_params import (
     REGULAR_SUPERVISOR_KEYS,
     REGULAR_VPC_KEYS,
 )
-from spiral_avoid.core.params import COMMON, ParamSpec, load_params
+from spiral_avoid.core.params import COMMON, load_params
 from spiral_avoid.core.supervisor import RegularController, SupervisorConfig
 from spiral_avoid.mavlink.client import (
     ClientUpdate,
@@ -111,11 +111,7 @@ def declare_regular_control(node: Node, common: Mapping[str, Any]) -> Supervisor
     sup_d, vpc_d = p["resolution_supervisor"], p["vpc_controller"]
     sup_keys, vpc_keys = REGULAR_SUPERVISOR_KEYS, REGULAR_VPC_KEYS
     values = declare_local_params(
-        node,
-        {
-            **{k: (REGULAR_CONTROL[k], sup_d[k]) for k in sup_keys},
-            **{k: (REGULAR_CONTROL[k], vpc_d[k]) for k in vpc_keys},
-        },
+        node, REGULAR_CONTROL, {**{k: sup_d[k] for k in sup_keys}, **{k: vpc_d[k] for k in vpc_keys}}
     )
     if float(values["thrust_min_n"]) >= float(values["thrust_max_n"]):
         raise NodeConfigError(f"{node.get_name()}: 'thrust_min_n' must be < 'thrust_max_n'")
@@ -124,12 +120,13 @@ def declare_regular_control(node: Node, common: Mapping[str, Any]) -> Supervisor
     return SupervisorConfig.from_params(sup, vpc)
 
 
-def bridge_param_specs() -> dict[str, tuple[ParamSpec, Any]]:
-    """Parameters of the bridge with their defaults (the common ``/**`` keys come from the params files)."""
+def bridge_param_defaults() -> dict[str, Any]:
+    """Defaults of the bridge's parameters (specs in :mod:`spiral_avoid.core.local_params`; the common
+    ``/**`` keys come from the params files)."""
     p = load_params()
     sup = p["resolution_supervisor"]
     period = float(sup["control_period_s"])
-    defaults: dict[str, Any] = {
+    return {
         **{key: sup[key] for key in COMMON},
         "listen_host": "127.0.0.1",
         "listen_port": 14540,
@@ -142,7 +139,6 @@ def bridge_param_specs() -> dict[str, tuple[ParamSpec, Any]]:
         "handshake_retry_s": 2.0,
         "diagnostics_period_s": 1.0,
     }
-    return {key: (LOCAL[key], value) for key, value in defaults.items()}
 
 
 def parse_setpoint(msg: JointState) -> tuple[float, float, float]:
@@ -163,7 +159,7 @@ class MavlinkBridgeNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        p = declare_local_params(self, bridge_param_specs())
+        p = declare_local_params(self, LOCAL, bridge_param_defaults())
         self.params = p
         self.period_s = float(p["control_period_s"])
         self.max_age_s = float(p["max_command_age_s"])

@@ -82,7 +82,6 @@ from std_msgs.msg import Float64, String
 
 from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
-from spiral_avoid.core.params import ParamSpec
 from spiral_avoid.core.supervisor import RegularController, SupervisorConfig
 from spiral_avoid.mavlink.autopilot import OffboardAutopilot
 from spiral_avoid.mavlink.codec import DEFAULT_THRUST_FULL_SCALE_N
@@ -124,7 +123,7 @@ class Phase(enum.StrEnum):
     FINISHED = "finished"
 
 
-_LOCAL_DEFAULTS: dict[str, Any] = {
+LOCAL_DEFAULTS: dict[str, Any] = {
     "encounter_kind": "collision",
     "seed": 0,
     "encounter_json": "",
@@ -144,10 +143,7 @@ _LOCAL_DEFAULTS: dict[str, Any] = {
     "clock_delay_fraction": 0.4,
     "diagnostics_period_s": 1.0,
 }
-LOCAL_PARAMS: dict[str, tuple[ParamSpec, Any]] = {
-    key: (LOCAL_SCHEMA[NODE_NAME][key], value) for key, value in _LOCAL_DEFAULTS.items()
-}
-"""The simulator's own parameters (specs in :mod:`spiral_avoid.core.local_params`) with their defaults."""
+"""Defaults of the simulator's own parameters (specs in :mod:`spiral_avoid.core.local_params`)."""
 
 
 def clock_due_after_data(step_at: float, data_out_at: float, clock_delay_s: float) -> tuple[float, bool]:
@@ -247,7 +243,7 @@ class QuadrotorSimNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         self.params = declare_node_params(self, NODE_NAME)
-        local = declare_local_params(self, LOCAL_PARAMS)
+        local = declare_local_params(self, LOCAL_SCHEMA[NODE_NAME], LOCAL_DEFAULTS)
         hold = declare_regular_control(self, self.params)
         self.local = local
         self.period_s = float(self.params["control_period_s"])

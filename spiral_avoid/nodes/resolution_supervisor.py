@@ -101,13 +101,14 @@ class ResolutionSupervisorNode(Node):
         vpc_defaults = load_params()["vpc_controller"]
         local = declare_local_params(
             self,
+            LOCAL,
             {
-                **{key: (LOCAL[key], vpc_defaults[key]) for key in SUPERVISOR_VPC_KEYS},
-                "vpc_output_max_age_s": (LOCAL["vpc_output_max_age_s"], 3.0 * self.period_s),
-                "attitude_max_age_s": (LOCAL["attitude_max_age_s"], 0.1),
-                "velocity_max_age_s": (LOCAL["velocity_max_age_s"], 0.1),
-                "vpc_output_wait_s": (LOCAL["vpc_output_wait_s"], 0.5 * self.period_s),
-                "diagnostics_period_s": (LOCAL["diagnostics_period_s"], 1.0),
+                **{key: vpc_defaults[key] for key in SUPERVISOR_VPC_KEYS},
+                "vpc_output_max_age_s": 3.0 * self.period_s,
+                "attitude_max_age_s": 0.1,
+                "velocity_max_age_s": 0.1,
+                "vpc_output_wait_s": 0.5 * self.period_s,
+                "diagnostics_period_s": 1.0,
             },
         )
         self.vpc_params = {key: local[key] for key in SUPERVISOR_VPC_KEYS}

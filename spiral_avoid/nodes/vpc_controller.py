@@ -104,10 +104,11 @@ class VPCControllerNode(Node):
         self.period_s = float(self.params["control_period_s"])
         local = declare_local_params(
             self,
+            LOCAL,
             {
-                "features_max_age_s": (LOCAL["features_max_age_s"], 2.0 * image_period),
-                "state_max_age_s": (LOCAL["state_max_age_s"], 0.1),
-                "diagnostics_period_s": (LOCAL["diagnostics_period_s"], 1.0),
+                "features_max_age_s": 2.0 * image_period,
+                "state_max_age_s": 0.1,
+                "diagnostics_period_s": 1.0,
             },
         )
         self.features_max_age_s = float(local["features_max_age_s"])
