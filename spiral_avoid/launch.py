@@ -707,18 +707,21 @@ class Monitor:
         rclpy.try_shutdown(context=self.context)  # type: ignore[attr-defined]
 
 
-SIM_DATA_COUNTS = (("/sim/own/pose", "instants"), ("/sim/intruder/pose", "instants"), ("/sim/range", "instants"),
-                   ("/camera/bearing", "frames"))
-"""The sim's data topics and the key of its ``/diagnostics`` status counting what it published on each."""
+def sim_data_counts() -> list[tuple[str, str]]:
+    """The sim's data topics and the key of its ``/diagnostics`` status counting what it published on each."""
+    from spiral_avoid.nodes import topics
+
+    per_instant = (topics.TRUTH_OWN, topics.TRUTH_INTRUDER, topics.TRUTH_RANGE)
+    return [(t.name, "instants") for t in per_instant] + [(topics.CAMERA_BEARING.name, "frames")]
 
 
 def recording_behind(sim: Mapping[str, str], recorder: Mapping[str, str]) -> list[str]:
     """Sim topics of which the recorder's report (``count:<topic>``) has fewer messages than the sim's
-    report says it published (:data:`SIM_DATA_COUNTS`); every one when either report is missing."""
+    report says it published (:func:`sim_data_counts`); every one when either report is missing."""
     from spiral_avoid.bags.recorder import COUNT_KEY
 
     behind = []
-    for topic, key in SIM_DATA_COUNTS:
+    for topic, key in sim_data_counts():
         published, written = sim.get(key, ""), recorder.get(COUNT_KEY + topic, "0")
         if not (published.isdigit() and written.isdigit() and int(written) >= int(published)):
             behind.append(topic)

@@ -142,7 +142,7 @@ def test_recording_behind_names_the_sim_topics_the_recorder_lacks(
 def test_the_sim_data_counts_name_the_contracts_topics() -> None:
     from spiral_avoid.nodes import topics
 
-    names = {t for t, _ in launch.SIM_DATA_COUNTS}
+    names = {t for t, _ in launch.sim_data_counts()}
     assert names == {topics.TRUTH_OWN.name, topics.TRUTH_INTRUDER.name, topics.TRUTH_RANGE.name,
                      topics.CAMERA_BEARING.name}
     assert {t.publisher for t in topics.ALL_TOPICS if t.name in names} == {"quadrotor_sim"}
