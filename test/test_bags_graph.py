@@ -35,6 +35,7 @@ import yaml
 from bag_fixtures import ROOT, child_env, filtered_copy, flight_bag, mcap_file, python
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from procfs import cmdline, proc_stats
 from rosbags.highlevel import AnyReader
 
 from spiral_avoid.bags.reader import read_bag
@@ -237,18 +238,8 @@ def _setpoints(path: Path) -> dict[int, tuple[float, float]]:
 
 def _child_pids(module: str) -> list[int]:
     """Pids of this process's children running ``python -m <module>``."""
-    me, found = os.getpid(), []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            argv = (d / "cmdline").read_bytes().split(b"\0")
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid == me and module.encode() in argv:
-            found.append(int(d.name))
-    return found
+    me = os.getpid()
+    return [pid for pid, fields in proc_stats() if int(fields[1]) == me and module.encode() in cmdline(pid)]
 
 
 class Stalls(threading.Thread):

@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from procfs import proc_stats
 
 from spiral_avoid.campaign.encounter_run import EncounterRunner
 from spiral_avoid.core.params import load_params
@@ -89,17 +90,7 @@ def alive(pid: int) -> bool:
 
 def processes_in_groups(pgids: set[int]) -> list[int]:
     """Live processes whose process group is one of ``pgids`` (a node's own children would be there)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) in pgids and fields[0] != "Z":
-            out.append(int(d.name))
-    return out
+    return [pid for pid, fields in proc_stats() if int(fields[2]) in pgids and fields[0] != "Z"]
 
 
 def in_process_reference() -> Any:
