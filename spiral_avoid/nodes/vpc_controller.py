@@ -204,15 +204,15 @@ class VPCControllerNode(Node):
     def on_tick(self) -> None:
         """One control period."""
         try:
-            self.loop_timing.tick(now_s(self), time.monotonic())
-            self._tick()
+            now = now_s(self)
+            self.loop_timing.tick(now, time.monotonic())
+            self._tick(now)
         except Exception as exc:  # the control loop must survive anything
             if not self.context.ok():  # shutting down: rclpy raised while taking a queued input
                 return
             self.health.drop("internal_error", f"control tick failed: {type(exc).__name__}: {exc}")
 
-    def _tick(self) -> None:
-        now = now_s(self)
+    def _tick(self, now: float) -> None:
         take_pending(self.input_subscriptions)  # inputs before control, also when this node fell behind
         ref = self.reference
         f, att = self.feature_history.at(now), self.attitude_history.at(now)
