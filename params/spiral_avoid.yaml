@@ -19,6 +19,8 @@ feature_ingest:
     min_frames_for_rate: 5         # open: frames before the rate estimate is trusted (0.4 s at 10 Hz)
     decision_process_noise: 0.001  # open: PSD of the slow filter whose rates feed Algorithms 1-2 (steady rate std 0.029 rad/s)
     ready_rate_std_radps: 0.04     # decide once that rate std <= vs_sdot = 0.04 rad/s (12 frames, 1.1 s, at the defaults)
+    size_noise_std: 0.05           # open: std of ln(angular size) per frame, the camera's relative size noise
+    size_process_noise: 0.001      # open: PSD of the expansion-rate filter on ln(angular size), 1/s^3
 
 avoidance_decision:
   ros__parameters:
@@ -79,12 +81,16 @@ quadrotor_sim:
     camera_feature_noise_std_rad: 0.04  # q_s: std 0.04 rad on sigma and gamma (vs_s), added in the camera frame
     feature_noise_enabled: true
     camera_mount_rpy_rad: [0.0, 0.0, 0.0]  # open: camera frame = body frame (FRD); mount translation neglected (eq. 16)
+    intruder_size_m: 0.5           # open: the intruder's physical size, the diameter of the 0.25 m collision sphere
+    camera_size_noise_std: 0.05    # open: relative (log-normal) noise on the apparent angular size, about a pixel at 20 px
     # --- encounters (spiral_avoid.sim.encounters) ---
-    t_cpa_min_s: 5.0               # t_cpa ~ U[5, 55] s
+    encounter_model: level         # reading of Section III.B/V.A: level intruders, t_cpa and r0 drawn, velocity implied and
+                                   # bounded (level-speed: speed and heading drawn, r0 derived; per-axis-3d: the stress mix)
+    t_cpa_min_s: 5.0               # t_cpa ~ U[5, 55] s (Table II)
     t_cpa_max_s: 55.0
-    r0_min_m: 0.0                  # r0 in [0, 40] m: encounters outside are resampled
-    r0_max_m: 40.0
-    intruder_speed_max_mps: 0.5    # v_t ~ U[-0.5, 0.5]^3 m/s
+    r0_min_m: 0.3                  # r0 ~ U[0.3, 40] m: Table II says [0, 40]; below the 0.25 m collision radius an encounter
+    r0_max_m: 40.0                 # starts collided, so 0.3 m is the smallest start outside it
+    intruder_speed_max_mps: 0.5    # |v_t| <= 0.5 m/s: Table II's v_t in [-0.5, 0.5] along a fixed heading (level flight)
     miss_distance_min_m: 0.5       # open: non-collision miss ~ U[0.5, 2.5] m perpendicular to the relative velocity;
     miss_distance_max_m: 2.5       # 0.5 = 2x the 0.25 m collision radius, 2.5 just beyond r* = 2 m so it is still a conflict
     duration_margin_s: 15.0        # open: each run lasts t_cpa + 15 s so the stopping criterion can fire after the CPA

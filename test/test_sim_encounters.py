@@ -148,7 +148,8 @@ def test_campaign_seeding_is_per_index() -> None:
 def test_config_from_params(params: dict[str, dict[str, Any]]) -> None:
     cfg = EncounterConfig.from_params(params["quadrotor_sim"])
     assert (cfg.t_cpa_min_s, cfg.t_cpa_max_s) == (5.0, 55.0)
-    assert (cfg.r0_min_m, cfg.r0_max_m) == (0.0, 40.0)
+    assert (cfg.r0_min_m, cfg.r0_max_m) == (0.3, 40.0)  # Table II's 0, moved outside the 0.25 m collision radius
+    assert cfg.model == "level"
     assert cfg.own_speed_mps == params["quadrotor_sim"]["forward_speed_mps"]
     assert generate_campaign("paper", 4, 1) == generate_campaign("paper", 4, 1, cfg)
 

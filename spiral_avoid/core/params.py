@@ -57,6 +57,8 @@ SCHEMA: dict[str, dict[str, ParamSpec]] = {
         "min_frames_for_rate": ParamSpec("int", 2, 100, "frames", "frames before rates are trusted"),
         "decision_process_noise": _f(1e-9, 100.0, "rad^2/s^3", "slow (decision) rate filter PSD"),
         "ready_rate_std_radps": _f(1e-6, 10.0, "rad/s", "decision-rate std at which the decision is taken"),
+        "size_noise_std": _f(1e-6, 1.0, "", "std of ln(angular size) per frame (expansion-rate filter)"),
+        "size_process_noise": _f(1e-9, 100.0, "1/s^3", "expansion-rate filter PSD on ln(angular size)"),
     },
     "avoidance_decision": {
         "feature_bound_rad": _f(0.0, 1.0, "rad", "vs_s, expected feature uncertainty"),
@@ -114,12 +116,15 @@ SCHEMA: dict[str, dict[str, ParamSpec]] = {
         "camera_mount_rpy_rad": ParamSpec(
             "float_list", -math.pi, math.pi, "rad", "camera->body roll, pitch, yaw", True, 3
         ),
+        "intruder_size_m": _f(1e-3, 100.0, "m", "physical size the camera renders the intruder's angular size from"),
+        "camera_size_noise_std": _f(0.0, 1.0, "", "relative (log-normal) std of the apparent angular size"),
         # encounters (spiral_avoid.sim.encounters)
+        "encounter_model": ParamSpec("str", doc="level | level-speed | per-axis-3d (spiral_avoid.sim.encounters)"),
         "t_cpa_min_s": _f(0.0, 1e4, "s", "time to closest approach, lower bound"),
         "t_cpa_max_s": _f(0.0, 1e4, "s", "time to closest approach, upper bound"),
         "r0_min_m": _f(0.0, 1e4, "m", "initial range, lower bound"),
         "r0_max_m": _f(0.0, 1e4, "m", "initial range, upper bound"),
-        "intruder_speed_max_mps": _f(0.0, 100.0, "m/s", "intruder velocity bound per NED axis"),
+        "intruder_speed_max_mps": _f(0.0, 100.0, "m/s", "intruder speed bound (per NED axis in per-axis-3d)"),
         "miss_distance_min_m": _f(0.0, 1e3, "m", "non-collision miss distance, lower bound"),
         "miss_distance_max_m": _f(0.0, 1e3, "m", "non-collision miss distance, upper bound"),
         "duration_margin_s": _f(0.0, 1e4, "s", "run length after t_cpa"),

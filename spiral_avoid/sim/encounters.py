@@ -1,30 +1,49 @@
-"""Constant-velocity intruder and the encounter generator of section V.A / Table II.
+"""Constant-velocity intruders and the encounter generator of Section V.A / Table II.
 
-Three kinds of encounter, all relative to the own vehicle's *unavoided* path (straight and level at
-``v`` along its initial heading):
+Every encounter is relative to the own vehicle's *unavoided* path (straight and level at ``v``
+along its initial heading). Three kinds:
 
-* ``collision``: ``t_cpa ~ U[t_cpa_min, t_cpa_max]``, ``v_t ~ U[-v_max, v_max]^3``; the intruder
-  is placed so that it coincides with the unavoided own vehicle at ``t_cpa`` (miss distance 0).
-* ``non-collision``: as above, but at ``t_cpa`` the intruder passes a miss distance
+* ``collision``: the intruder coincides with the unavoided own vehicle at ``t_cpa`` (miss 0);
+* ``non-collision``: at ``t_cpa`` the intruder passes a miss distance
   ``d ~ U[miss_distance_min, miss_distance_max]`` (default [0.5, 2.5] m) away, along a uniformly
-  random direction perpendicular to the relative velocity; ``d`` is then exactly the unavoided
-  minimum range and ``t_cpa`` the time of closest approach. The lower bound is twice the 0.25 m
-  collision radius, so no non-collision encounter is a collision if nobody manoeuvres; the upper
-  bound is just beyond the VPC's reference range ``r* = 2 m``, so the intruder still passes close
-  enough to be a conflict worth avoiding.
-* ``random``: ``r0 ~ U[r0_min, r0_max]`` along a uniformly random direction, ``v_t`` as above;
-  resampled until the unavoided time of closest approach lies in ``[t_cpa_min, t_cpa_max]`` (all the
-  paper's encounters are bounded by t_cpa, r0 and the intruder speed).
+  random direction perpendicular to the relative velocity, so ``d`` is exactly the unavoided
+  minimum range. The lower bound is twice the 0.25 m collision radius; the upper bound is just
+  beyond the VPC's reference range ``r* = 2 m``, so the intruder still passes close enough to be
+  a conflict worth avoiding;
+* ``random``: ``r0 ~ U[r0_min, r0_max]`` along a uniformly random direction, velocity drawn as the
+  model says, resampled until the unavoided closest approach lies in ``[t_cpa_min, t_cpa_max]``.
 
-Every kind is resampled until the initial range ``r0`` lies in ``[r0_min, r0_max]`` (Table II:
-``[0, 40]`` m). For collision encounters this truncates ``|v - v_t| t_cpa <= 40 m``, so long
-``t_cpa`` come with slower relative speeds. The run lasts ``t_cpa + duration_margin_s`` (15 s by
-default) so the stopping criterion has time to fire after the closest approach.
+How t_cpa, r0 and the intruder velocity are drawn jointly is the *encounter model*
+(``EncounterConfig.model``, parameter ``encounter_model``). Section III.B moves the object frame
+"with a constant velocity v_t and fixed heading Phi" (level flight, beta = 0), Table II gives
+``t_cpa in [5, 55] s``, ``r0 in [0, 40] m``, ``v_t in [-0.5, 0.5] m/s``, and Section V.A says
+"all encounters were bounded by the time to closest approach t_cpa, initial range r0 and object
+velocity". The models:
+
+* ``level`` (the default, the ``paper`` campaign mix): ``t_cpa ~ U[t_cpa_min, t_cpa_max]`` and
+  ``r0 ~ U[r0_min, r0_max]`` are drawn, as the two encounter ranges of Table II; the heading of
+  the relative velocity ``chi ~ U[0, 2 pi)`` (level); the relative velocity is then implied
+  (``|v_rel| = sqrt(r0^2 - d^2) / t_cpa``) and the object velocity is the bound: a draw whose
+  intruder speed ``|v_own + v_rel|`` exceeds ``intruder_speed_max`` is rejected. The intruder flies
+  level (its velocity has no vertical component); a non-collision intruder may fly at another
+  height (its miss direction is random around the relative velocity).
+* ``level-speed``: the intruder's signed speed ``u ~ U[-v_max, v_max]`` along a heading
+  ``Phi ~ U[0, 2 pi)`` and ``t_cpa`` are drawn, ``r0`` follows from them and a draw with ``r0``
+  outside its range is rejected. This reading puts many collision encounters within 3 m
+  (slow relative speeds): it is kept as the ``paper-speed`` campaign mix.
+* ``per-axis-3d``: ``v_t ~ U[-v_max, v_max]^3`` (a vertical component too), ``t_cpa`` drawn, ``r0``
+  derived and bounded: the project's first reading, kept as the ``stress-3d`` stress mix. Its draws
+  are unchanged from that reading.
+
+``r0_min`` is 0.3 m by default: Table II's lower bound 0 would start some encounters inside the
+0.25 m collision radius, i.e. collided before anything is seen. The run lasts
+``t_cpa + duration_margin_s`` (15 s by default) so the stopping criterion has time to fire after
+the closest approach.
 
 Seeds: one integer per encounter recreates it and its simulation noise. A campaign derives the
 seed of encounter ``i`` from ``SeedSequence(campaign_seed, spawn_key=(i,))``, so results do not
-depend on how encounters are shared among workers. Use :func:`plant_rng` and :func:`camera_rng`
-for the simulation's generators.
+depend on how encounters are shared among workers. Use :func:`plant_rng`, :func:`camera_rng` and
+:func:`size_rng` for the simulation's generators.
 """
 
 from __future__ import annotations
@@ -32,7 +51,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -43,15 +62,19 @@ from spiral_avoid.core.errors import InvalidInputError, ParameterError
 Vec3 = NDArray[np.float64]
 Triple = tuple[float, float, float]
 EncounterKind = Literal["collision", "non-collision", "random"]
-CampaignMix = Literal["paper", "collision", "non-collision", "random"]
+EncounterModel = Literal["level", "level-speed", "per-axis-3d"]
 
 KINDS: tuple[str, ...] = ("collision", "non-collision", "random")
-MIXES: tuple[str, ...] = ("paper", "collision", "non-collision", "random")
+MODELS: tuple[str, ...] = ("level", "level-speed", "per-axis-3d")
+MIX_MODELS: dict[str, str] = {"paper": "level", "paper-speed": "level-speed", "stress-3d": "per-axis-3d"}
+"""Campaign mixes of half collision, half non-collision encounters, and the model each uses."""
+MIXES: tuple[str, ...] = (*MIX_MODELS, "collision", "non-collision", "random")
 
-# Stream keys under an encounter seed: geometry, plant noise, camera noise.
+# Stream keys under an encounter seed: geometry, plant noise, camera noise, apparent-size noise.
 _GEOMETRY_STREAM = 0
 _PLANT_STREAM = 1
 _CAMERA_STREAM = 2
+_SIZE_STREAM = 3
 _MAX_ATTEMPTS = 100_000
 
 
@@ -61,7 +84,7 @@ class EncounterConfig:
 
     t_cpa_min_s: float = 5.0
     t_cpa_max_s: float = 55.0
-    r0_min_m: float = 0.0
+    r0_min_m: float = 0.3
     r0_max_m: float = 40.0
     intruder_speed_max_mps: float = 0.5
     miss_distance_min_m: float = 0.5
@@ -70,6 +93,7 @@ class EncounterConfig:
     own_speed_mps: float = 0.1
     own_initial_position_ned_m: Triple = (0.0, 0.0, -10.0)
     own_initial_heading_rad: float = 0.0
+    model: str = "level"
 
     @classmethod
     def from_params(cls, p: Mapping[str, Any]) -> EncounterConfig:
@@ -88,6 +112,7 @@ class EncounterConfig:
                 own_speed_mps=float(p["forward_speed_mps"]),
                 own_initial_position_ned_m=(pos[0], pos[1], pos[2]),
                 own_initial_heading_rad=float(p["own_initial_heading_rad"]),
+                model=str(p.get("encounter_model", "level")),
             )
         except KeyError as exc:
             raise ParameterError(f"quadrotor_sim: missing encounter parameter {exc}") from exc
@@ -102,6 +127,8 @@ class EncounterConfig:
             raise ParameterError("quadrotor_sim: need 0 <= r0_min_m < r0_max_m")
         if not 0.0 <= self.miss_distance_min_m <= self.miss_distance_max_m:
             raise ParameterError("quadrotor_sim: need 0 <= miss_distance_min_m <= miss_distance_max_m")
+        if self.model not in MODELS:
+            raise ParameterError(f"quadrotor_sim: encounter_model must be one of {', '.join(MODELS)} (got {self.model!r})")
 
 
 @dataclass(frozen=True)
@@ -231,6 +258,11 @@ def camera_rng(enc: Encounter) -> np.random.Generator:
     return _stream(enc.seed, _CAMERA_STREAM)
 
 
+def size_rng(enc: Encounter) -> np.random.Generator:
+    """The generator for the camera's apparent-size noise (its own stream: bearings are unchanged)."""
+    return _stream(enc.seed, _SIZE_STREAM)
+
+
 def campaign_encounter_seed(campaign_seed: int, index: int) -> int:
     """Seed of encounter ``index`` of a campaign: a 63-bit integer (fits a ROS int64 parameter)."""
     words = np.random.SeedSequence(campaign_seed, spawn_key=(index,)).generate_state(2, np.uint32)
@@ -258,6 +290,107 @@ def _cpa(rel_pos: Vec3, rel_vel: Vec3) -> float:
     return 0.0 if vv == 0.0 else -float(rel_pos @ rel_vel) / vv
 
 
+Draw = tuple[float, float, float, Vec3, Vec3]
+"""(t_cpa s, r0 m, miss distance m, relative position at t = 0, intruder velocity), NED."""
+
+
+def _draw_per_axis_3d(kind: str, rng: np.random.Generator, cfg: EncounterConfig, v_own: Vec3) -> Draw | None:
+    """``per-axis-3d``: v_t per NED axis, t_cpa drawn, r0 derived (``random``: r0 drawn, t_cpa derived)."""
+    vmax = cfg.intruder_speed_max_mps
+    v_t = rng.uniform(-vmax, vmax, 3)
+    v_rel = v_t - v_own
+    if kind == "random":
+        r0 = float(rng.uniform(cfg.r0_min_m, cfg.r0_max_m))
+        u = rng.standard_normal(3)
+        nu = float(np.linalg.norm(u))
+        if nu < 1e-12 or r0 <= 0.0:
+            return None
+        rel0 = r0 * u / nu
+        t_cpa = _cpa(rel0, v_rel)
+        if not cfg.t_cpa_min_s <= t_cpa <= cfg.t_cpa_max_s:
+            return None
+        return t_cpa, r0, float(np.linalg.norm(rel0 + t_cpa * v_rel)), rel0, v_t
+    t_cpa = float(rng.uniform(cfg.t_cpa_min_s, cfg.t_cpa_max_s))
+    if kind == "collision":
+        miss, offset = 0.0, np.zeros(3)
+    else:
+        miss = float(rng.uniform(cfg.miss_distance_min_m, cfg.miss_distance_max_m))
+        angle = float(rng.uniform(0.0, 2.0 * math.pi))
+        if float(np.linalg.norm(v_rel)) < 1e-9:
+            return None
+        offset = miss * _unit_perpendicular(v_rel, angle)
+    rel0 = offset - t_cpa * v_rel  # relative position at t_cpa is ``offset``; back-propagate to t = 0
+    return t_cpa, float(np.linalg.norm(rel0)), miss, rel0, v_t
+
+
+def _level(angle: float) -> Vec3:
+    return np.array([math.cos(angle), math.sin(angle), 0.0])
+
+
+def _miss_offset(kind: str, rng: np.random.Generator, cfg: EncounterConfig, v_rel_dir: Vec3) -> tuple[float, Vec3]:
+    """Miss distance and the relative position at t_cpa: 0 for a collision, else ``d`` at a random
+    angle around the (level) relative velocity: horizontal at 0 and pi, vertical at +-pi/2."""
+    if kind == "collision":
+        return 0.0, np.zeros(3)
+    miss = float(rng.uniform(cfg.miss_distance_min_m, cfg.miss_distance_max_m))
+    angle = float(rng.uniform(0.0, 2.0 * math.pi))
+    lateral = np.array([-v_rel_dir[1], v_rel_dir[0], 0.0])
+    return miss, miss * (math.cos(angle) * lateral + math.sin(angle) * np.array([0.0, 0.0, 1.0]))
+
+
+def _draw_level(kind: str, rng: np.random.Generator, cfg: EncounterConfig, v_own: Vec3) -> Draw | None:
+    """``level``: t_cpa and r0 drawn, the level relative velocity implied, bounded by the speed."""
+    if kind == "random":
+        return _draw_level_random(rng, cfg, v_own)
+    t_cpa = float(rng.uniform(cfg.t_cpa_min_s, cfg.t_cpa_max_s))
+    r0 = float(rng.uniform(cfg.r0_min_m, cfg.r0_max_m))
+    chi = float(rng.uniform(0.0, 2.0 * math.pi))
+    direction = _level(chi)
+    miss, offset = _miss_offset(kind, rng, cfg, direction)
+    if r0 <= miss or t_cpa <= 0.0:
+        return None
+    v_rel = direction * (math.sqrt(r0 * r0 - miss * miss) / t_cpa)
+    v_t = v_own + v_rel
+    v_t[2] = 0.0
+    if float(np.linalg.norm(v_t)) > cfg.intruder_speed_max_mps:
+        return None
+    return t_cpa, r0, miss, offset - t_cpa * v_rel, v_t
+
+
+def _draw_level_speed(kind: str, rng: np.random.Generator, cfg: EncounterConfig, v_own: Vec3) -> Draw | None:
+    """``level-speed``: signed speed along a heading and t_cpa drawn, r0 derived and bounded."""
+    if kind == "random":
+        return _draw_level_random(rng, cfg, v_own)
+    v_t = float(rng.uniform(-cfg.intruder_speed_max_mps, cfg.intruder_speed_max_mps)) * _level(
+        float(rng.uniform(0.0, 2.0 * math.pi))
+    )
+    t_cpa = float(rng.uniform(cfg.t_cpa_min_s, cfg.t_cpa_max_s))
+    v_rel = v_t - v_own
+    speed = float(np.linalg.norm(v_rel))
+    if speed < 1e-9:
+        return None
+    miss, offset = _miss_offset(kind, rng, cfg, v_rel / speed)
+    rel0 = offset - t_cpa * v_rel
+    return t_cpa, float(np.linalg.norm(rel0)), miss, rel0, v_t
+
+
+def _draw_level_random(rng: np.random.Generator, cfg: EncounterConfig, v_own: Vec3) -> Draw | None:
+    """``random`` kind of the level models: r0 along a level bearing, level v_t, t_cpa bounded."""
+    r0 = float(rng.uniform(cfg.r0_min_m, cfg.r0_max_m))
+    rel0 = r0 * _level(float(rng.uniform(0.0, 2.0 * math.pi)))
+    v_t = float(rng.uniform(-cfg.intruder_speed_max_mps, cfg.intruder_speed_max_mps)) * _level(
+        float(rng.uniform(0.0, 2.0 * math.pi))
+    )
+    v_rel = v_t - v_own
+    t_cpa = _cpa(rel0, v_rel)
+    if r0 <= 0.0 or not cfg.t_cpa_min_s <= t_cpa <= cfg.t_cpa_max_s:
+        return None
+    return t_cpa, r0, float(np.linalg.norm(rel0 + t_cpa * v_rel)), rel0, v_t
+
+
+_DRAWS = {"level": _draw_level, "level-speed": _draw_level_speed, "per-axis-3d": _draw_per_axis_3d}
+
+
 def generate_encounter(
     kind: str,
     rng_or_seed: np.random.Generator | int,
@@ -266,8 +399,8 @@ def generate_encounter(
     index: int = 0,
     campaign_seed: int | None = None,
 ) -> Encounter:
-    """Sample one encounter of ``kind``. An integer seed is stored in the encounter as is; a
-    generator contributes a fresh 63-bit seed drawn from it."""
+    """Sample one encounter of ``kind`` with ``cfg.model``. An integer seed is stored in the
+    encounter as is; a generator contributes a fresh 63-bit seed drawn from it."""
     if kind not in KINDS:
         raise InvalidInputError(f"unknown encounter kind {kind!r} (known: {', '.join(KINDS)})")
     cfg = cfg or EncounterConfig()
@@ -279,36 +412,13 @@ def generate_encounter(
     rng = _stream(seed, _GEOMETRY_STREAM)
     p_own = np.asarray(cfg.own_initial_position_ned_m, dtype=float)
     psi = cfg.own_initial_heading_rad
-    v_own = cfg.own_speed_mps * np.array([math.cos(psi), math.sin(psi), 0.0])
-    vmax = cfg.intruder_speed_max_mps
+    v_own = cfg.own_speed_mps * _level(psi)
+    draw = _DRAWS[cfg.model]
     for _ in range(_MAX_ATTEMPTS):
-        v_t = rng.uniform(-vmax, vmax, 3)
-        v_rel = v_t - v_own
-        if kind == "random":
-            r0 = float(rng.uniform(cfg.r0_min_m, cfg.r0_max_m))
-            u = rng.standard_normal(3)
-            nu = float(np.linalg.norm(u))
-            if nu < 1e-12 or r0 <= 0.0:
-                continue
-            rel0 = r0 * u / nu
-            t_cpa = _cpa(rel0, v_rel)
-            if not cfg.t_cpa_min_s <= t_cpa <= cfg.t_cpa_max_s:
-                continue
-            miss = float(np.linalg.norm(rel0 + t_cpa * v_rel))
-        else:
-            t_cpa = float(rng.uniform(cfg.t_cpa_min_s, cfg.t_cpa_max_s))
-            if kind == "collision":
-                miss = 0.0
-                offset = np.zeros(3)
-            else:
-                miss = float(rng.uniform(cfg.miss_distance_min_m, cfg.miss_distance_max_m))
-                angle = float(rng.uniform(0.0, 2.0 * math.pi))
-                if float(np.linalg.norm(v_rel)) < 1e-9:
-                    continue
-                offset = miss * _unit_perpendicular(v_rel, angle)
-            # Relative position at t_cpa is ``offset``; back-propagate to t = 0.
-            rel0 = offset - t_cpa * v_rel
-            r0 = float(np.linalg.norm(rel0))
+        got = draw(kind, rng, cfg, v_own)
+        if got is None:
+            continue
+        t_cpa, r0, miss, rel0, v_t = got
         if not cfg.r0_min_m <= r0 <= cfg.r0_max_m:
             continue
         return Encounter(
@@ -330,13 +440,14 @@ def generate_encounter(
 
 
 def campaign_kinds(mix: str, n: int) -> list[str]:
-    """Kinds of a campaign's ``n`` encounters. ``paper`` alternates collision (even indices) and
-    non-collision (odd), i.e. ceil(n/2) and floor(n/2), so any prefix stays balanced."""
+    """Kinds of a campaign's ``n`` encounters. ``paper``, ``paper-speed`` and ``stress-3d`` alternate
+    collision (even indices) and non-collision (odd), i.e. ceil(n/2) and floor(n/2), so any prefix
+    stays balanced."""
     if mix not in MIXES:
         raise InvalidInputError(f"unknown campaign mix {mix!r} (known: {', '.join(MIXES)})")
     if n < 0:
         raise InvalidInputError(f"campaign size must be >= 0, got {n}")
-    if mix == "paper":
+    if mix in MIX_MODELS:
         return ["collision" if i % 2 == 0 else "non-collision" for i in range(n)]
     return [mix] * n
 
@@ -346,12 +457,16 @@ def generate_campaign(
 ) -> list[Encounter]:
     """``n`` encounters of ``mix``; encounter ``i`` depends only on (``seed``, ``i``, ``mix``).
 
-    ``cfg`` defaults to the ``quadrotor_sim`` section of the project's parameter files.
+    ``cfg`` defaults to the ``quadrotor_sim`` section of the project's parameter files. The mixes
+    ``paper``, ``paper-speed`` and ``stress-3d`` set its model (:data:`MIX_MODELS`); the kind mixes
+    (``collision``, ``non-collision``, ``random``) use ``cfg.model``.
     """
     if cfg is None:
         from spiral_avoid.core.params import load_params
 
         cfg = EncounterConfig.from_params(load_params()["quadrotor_sim"])
+    if mix in MIX_MODELS:
+        cfg = replace(cfg, model=MIX_MODELS[mix])
     return [
         generate_encounter(
             kind, campaign_encounter_seed(seed, i), cfg, index=i, campaign_seed=seed
