@@ -174,15 +174,10 @@ def overtaking_at_detection(enc: Encounter, params: Mapping[str, Mapping[str, An
     @dataclass
     class _Own:
         position: Any
+        velocity: Any
 
-    flag = overtaking_flag(enc.own_heading_rad, enc.own_speed_mps)
-    return bool(
-        flag(
-            _Own(enc.own_unavoided_position_at(t)),
-            enc.intruder_position_at(t),
-            np.asarray(enc.intruder_velocity_ned, dtype=float),
-        )
-    )
+    own = _Own(enc.own_unavoided_position_at(t), enc.own_velocity_ned)
+    return overtaking_flag(own, enc.intruder_position_at(t), np.asarray(enc.intruder_velocity_ned, dtype=float))
 
 
 # --- the graph's processes -----------------------------------------------------------------------

@@ -16,13 +16,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from spiral_avoid.core.overtaking import is_overtaking
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.pipeline import AvoidancePipeline
 from spiral_avoid.core.vpc import SphericalVPC
 from spiral_avoid.core.vpc_model import VPCConfig
 from spiral_avoid.sim.camera import CameraConfig, SphericalCamera
 from spiral_avoid.sim.closed_loop import FlightLog, fly
-from spiral_avoid.sim.encounters import Encounter, camera_rng, plant_rng
+from spiral_avoid.sim.encounters import Encounter, camera_rng, plant_rng, size_rng
 from spiral_avoid.sim.plant import PlantConfig, QuadrotorPlant
 
 COLLISION_RADIUS_M = 0.25
@@ -70,28 +71,24 @@ def classify(min_range_m: float, k_s: int | None) -> str:
     return "successful" if k_s is not None else "unsuccessful"
 
 
-def overtaking_flag(own_heading_rad: float, own_speed_mps: float) -> Any:
-    """The paper's "qualitative measure of the rate of change of object size" for overtaking.
-
-    Ground truth stands in for it: the intruder is ahead (within +-90 deg of the heading) and moves
-    the same way as the own vehicle, but slower, so the own vehicle is catching it up.
-    """
-    heading = np.array([math.cos(own_heading_rad), math.sin(own_heading_rad), 0.0])
-
-    def flag(own_state: Any, intruder_pos: NDArray[np.float64], intruder_v: NDArray[np.float64]) -> bool:
-        rel = intruder_pos - own_state.position
-        along = float(intruder_v @ heading)
-        return bool(float(rel @ heading) > 0.0 and 0.0 < along < own_speed_mps)
-
-    return flag
+def overtaking_flag(own_state: Any, intruder_pos: NDArray[np.float64], intruder_v: NDArray[np.float64]) -> bool:
+    """Ground-truth overtaking cue: the own vehicle overtakes the intruder in the CAR 162(3) /
+    ICAO Annex 2 sense (:func:`spiral_avoid.core.overtaking.is_overtaking`), from the true states."""
+    return is_overtaking(own_state.position, own_state.velocity, intruder_pos, intruder_v)
 
 
 class EncounterRunner:
-    """Reusable per-process context: parameters and one VPC built once (CasADi set-up is costly)."""
+    """Reusable per-process context: parameters and one VPC built once (CasADi set-up is costly).
 
-    def __init__(self, params: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+    ``vpc`` reuses an existing controller; it must have been built from the same ``vpc_controller``
+    section (a threshold sweep shares one VPC between settings that differ only elsewhere).
+    """
+
+    def __init__(
+        self, params: Mapping[str, Mapping[str, Any]] | None = None, *, vpc: SphericalVPC | None = None
+    ) -> None:
         self.params = {k: dict(v) for k, v in (params or load_params()).items()}
-        self.vpc = SphericalVPC(VPCConfig.from_params(self.params["vpc_controller"]))
+        self.vpc = vpc if vpc is not None else SphericalVPC(VPCConfig.from_params(self.params["vpc_controller"]))
         sim = self.params["quadrotor_sim"]
         self.plant_cfg = PlantConfig.from_params(sim)
         self.camera_cfg = CameraConfig.from_params(sim)
@@ -105,10 +102,9 @@ class EncounterRunner:
             yaw_rad=enc.own_heading_rad,
             speed_mps=enc.own_speed_mps,
         )
-        camera = SphericalCamera(self.camera_cfg, camera_rng(enc))
+        camera = SphericalCamera(self.camera_cfg, camera_rng(enc), size_rng(enc))
         pipeline = AvoidancePipeline(self.params, avoidance=avoidance, vpc=self.vpc)
         vt = np.asarray(enc.intruder_velocity_ned, dtype=float)
-        flag = overtaking_flag(enc.own_heading_rad, enc.own_speed_mps)
         return fly(
             plant,
             camera.observe,
@@ -117,7 +113,8 @@ class EncounterRunner:
             intruder_v=vt,
             duration_s=enc.duration_s,
             image_period_s=self.camera_cfg.image_period_s,
-            overtaking=lambda s, p: flag(s, p, vt),
+            overtaking=lambda s, p: overtaking_flag(s, p, vt),
+            size_camera=camera.observe_size,
             record=record,
         )
 

@@ -23,6 +23,7 @@ from spiral_avoid.core.decision import Decision, DecisionConfig, decide
 from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.geometry import Mat3, derotate_bearing
 from spiral_avoid.core.rates import FeatureEstimate, FeatureRateFilter, RateFilterConfig
+from spiral_avoid.core.size_rate import SizeEstimate, SizeFilterConfig, SizeRateFilter
 from spiral_avoid.core.supervisor import Mode, ResolutionSupervisor, SupervisorConfig
 from spiral_avoid.core.vpc import SphericalVPC, VPCResult
 from spiral_avoid.core.vpc_model import VPCConfig
@@ -72,6 +73,8 @@ class AvoidancePipeline:
         self.mount = mount
         self.dt = float(params["vpc_controller"]["control_period_s"])
         self.filter = FeatureRateFilter(RateFilterConfig.from_params(params["feature_ingest"]))
+        self.size_filter = SizeRateFilter(SizeFilterConfig.from_params(params["feature_ingest"]))
+        self._last_size_t: float | None = None
         self.decision_cfg = DecisionConfig.from_params(params["avoidance_decision"])
         self.vpc = vpc if vpc is not None else SphericalVPC(VPCConfig.from_params(params["vpc_controller"]))
         self.vpc.reset()
@@ -94,22 +97,45 @@ class AvoidancePipeline:
         return self.supervisor.k_s
 
     def on_frame(
-        self, t: float, bearing_cam: ArrayLike, roll: float, pitch: float, *, overtaking: bool = False
+        self,
+        t: float,
+        bearing_cam: ArrayLike,
+        roll: float,
+        pitch: float,
+        *,
+        overtaking: bool = False,
+        angular_size_rad: float | None = None,
     ) -> FeatureEstimate | None:
-        """Fuse one camera frame taken at ``t`` (s); returns None (and counts why) if rejected."""
+        """Fuse one camera frame taken at ``t`` (s); returns None (and counts why) if rejected.
+
+        ``angular_size_rad`` is the intruder's apparent size in the same frame, when the camera
+        reports one; a bad size is counted as a rejection but does not reject the bearing."""
         try:
             f = derotate_bearing(bearing_cam, roll, pitch, mount=self.mount)
             est = self.filter.update(t, f.sigma, f.gamma)
         except InvalidInputError as exc:
-            self.counters.frames_rejected += 1
-            self.counters.last_rejection = str(exc)
-            if len(self.counters.rejections) < 100:
-                self.counters.rejections.append(f"t={t:.3f}: {exc}")
+            self._reject(t, exc)
             return None
         self.counters.frames_accepted += 1
         self.overtaking = overtaking
         self._last_frame_t = t
+        if angular_size_rad is not None:
+            try:
+                self.size_filter.update(t, angular_size_rad)
+                self._last_size_t = t
+            except InvalidInputError as exc:
+                self._reject(t, exc)
         return est
+
+    def _reject(self, t: float, exc: InvalidInputError) -> None:
+        self.counters.frames_rejected += 1
+        self.counters.last_rejection = str(exc)
+        if len(self.counters.rejections) < 100:
+            self.counters.rejections.append(f"t={t:.3f}: {exc}")
+
+    def size_estimate(self, t: float) -> SizeEstimate | None:
+        """The apparent-size estimate predicted to ``t`` (s), or None before the first size."""
+        return None if self._last_size_t is None else self.size_filter.estimate(t)
 
     def control_step(self, k: int, t: float, z_dot: float, psi: float, omega: float) -> ControlRecord:
         """Run decision (once), VPC and supervisor at control step ``k``, time ``t`` (s).

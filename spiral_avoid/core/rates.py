@@ -64,8 +64,8 @@ class FeatureEstimate:
     rate_std: float = math.inf
 
 
-class _AngleKF:
-    """Constant-rate Kalman filter for one angle; ``wrapped`` selects circle-minus innovations."""
+class ConstantRateKF:
+    """Constant-rate Kalman filter [value, rate] for one scalar; ``wrapped`` uses circle-minus innovations."""
 
     def __init__(self, wrapped: bool, r: float, q: float) -> None:
         self.wrapped = wrapped
@@ -112,10 +112,10 @@ class FeatureRateFilter:
     def __init__(self, cfg: RateFilterConfig | None = None) -> None:
         self.cfg = cfg or RateFilterConfig()
         r = self.cfg.measurement_std_rad**2
-        self._sigma = _AngleKF(False, r, self.cfg.process_noise)
-        self._gamma = _AngleKF(True, r, self.cfg.process_noise)
-        self._sigma_d = _AngleKF(False, r, self.cfg.decision_process_noise)
-        self._gamma_d = _AngleKF(True, r, self.cfg.decision_process_noise)
+        self._sigma = ConstantRateKF(False, r, self.cfg.process_noise)
+        self._gamma = ConstantRateKF(True, r, self.cfg.process_noise)
+        self._sigma_d = ConstantRateKF(False, r, self.cfg.decision_process_noise)
+        self._gamma_d = ConstantRateKF(True, r, self.cfg.decision_process_noise)
         self._filters = ((self._sigma, self._sigma_d), (self._gamma, self._gamma_d))
         self._t: float | None = None
         self._frames = 0

@@ -7,6 +7,11 @@ eq. 16). The true body-frame bearing uses the vehicle's full attitude, ZYX Euler
 added to the camera-frame features ``[sigma, gamma]`` and the noisy features are returned as a unit
 vector, which is what a detector on a spherical image reports. De-rotating a noise-free observation
 with :func:`spiral_avoid.core.geometry.derotate_bearing` gives the level, yaw-aligned features.
+
+The camera also renders the intruder's apparent angular size ``theta = 2 asin(L / 2r)`` (rad) of a
+sphere of diameter ``L = intruder_size_m`` at range ``r`` (``pi`` once inside it), with relative
+log-normal noise ``theta exp(n)``, ``n ~ N(0, camera_size_noise_std^2)`` drawn from its own
+generator so the bearing noise sequence does not depend on it.
 """
 
 from __future__ import annotations
@@ -48,6 +53,8 @@ class CameraConfig:
     mount_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     image_period_s: float = 0.1
     control_period_s: float = 0.025
+    intruder_size_m: float = 0.5
+    size_noise_std: float = 0.05
 
     @classmethod
     def from_params(cls, p: Mapping[str, Any]) -> CameraConfig:
@@ -60,6 +67,8 @@ class CameraConfig:
                 mount_rpy_rad=(rpy[0], rpy[1], rpy[2]),
                 image_period_s=float(p["image_period_s"]),
                 control_period_s=float(p["control_period_s"]),
+                intruder_size_m=float(p["intruder_size_m"]),
+                size_noise_std=float(p["camera_size_noise_std"]),
             )
         except KeyError as exc:
             raise ParameterError(f"quadrotor_sim: missing camera parameter {exc}") from exc
@@ -90,9 +99,13 @@ def frame_decimation(image_period_s: float, control_period_s: float) -> int:
 class SphericalCamera:
     """Bearing-only spherical camera with seeded feature noise."""
 
-    def __init__(self, cfg: CameraConfig, rng: np.random.Generator) -> None:
+    def __init__(
+        self, cfg: CameraConfig, rng: np.random.Generator, size_rng: np.random.Generator | None = None
+    ) -> None:
         self.cfg = cfg
         self.rng = rng
+        self.size_rng = size_rng if size_rng is not None else np.random.default_rng(0)
+        self._size_std = cfg.size_noise_std if cfg.noise_enabled else 0.0
         self.mount: Mat3 = mount_matrix(*cfg.mount_rpy_rad)
         self.decimation = frame_decimation(cfg.image_period_s, cfg.control_period_s)
         self._std = cfg.feature_noise_std_rad if cfg.noise_enabled else 0.0
@@ -128,3 +141,19 @@ class SphericalCamera:
     def observe_features(self, own_state: AttitudePose, intruder_pos_ned: ArrayLike) -> Features:
         """:meth:`observe` as camera-frame features (sigma wrapped into [0, pi])."""
         return unit_to_features(self.observe(own_state, intruder_pos_ned))
+
+    def true_angular_size(self, own: AttitudePose, intruder_pos_ned: ArrayLike) -> float:
+        """Noise-free apparent angular size of the intruder, rad (``pi`` within half its size)."""
+        rel = np.asarray(intruder_pos_ned, dtype=float).reshape(-1) - np.asarray(own.position, dtype=float).reshape(-1)
+        r = float(np.linalg.norm(rel))
+        if not math.isfinite(r):
+            raise InvalidInputError(f"bad intruder or own position (relative {rel.tolist()})")
+        half = self.cfg.intruder_size_m / 2.0
+        return math.pi if r <= half else 2.0 * math.asin(half / r)
+
+    def observe_size(self, own_state: AttitudePose, intruder_pos_ned: ArrayLike) -> float:
+        """Noisy apparent angular size, rad: ``theta exp(n)`` clipped to ``pi``."""
+        theta = self.true_angular_size(own_state, intruder_pos_ned)
+        if self._size_std == 0.0:
+            return theta
+        return min(math.pi, theta * math.exp(self._size_std * float(self.size_rng.standard_normal())))

@@ -111,9 +111,13 @@ def fly(
     duration_s: float,
     image_period_s: float,
     overtaking: Callable[[Any, NDArray[np.float64]], bool] | None = None,
+    size_camera: Callable[[Any, NDArray[np.float64]], float] | None = None,
     record: bool = True,
 ) -> FlightLog:
-    """Fly ``duration_s`` of sim time; returns the log with k_d, k_s and the minimum range."""
+    """Fly ``duration_s`` of sim time; returns the log with k_d, k_s and the minimum range.
+
+    ``size_camera`` (own state, intruder position) -> apparent angular size (rad), taken with each
+    frame when given."""
     dt = pipeline.dt
     steps = round(duration_s / dt)
     frame_every = max(1, round(image_period_s / dt))
@@ -137,7 +141,8 @@ def fly(
             break
         if k % frame_every == 0:
             ov = overtaking(s, intr) if overtaking is not None else False
-            pipeline.on_frame(t, camera(s, intr), s.roll, s.pitch, overtaking=ov)
+            size = size_camera(s, intr) if size_camera is not None else None
+            pipeline.on_frame(t, camera(s, intr), s.roll, s.pitch, overtaking=ov, angular_size_rad=size)
         rec = pipeline.control_step(k, t, float(s.velocity[2]), s.yaw, s.yaw_rate)
         if record:
             log.t.append(t)
