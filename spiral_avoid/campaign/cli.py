@@ -20,6 +20,7 @@ from spiral_avoid.campaign.encounter_run import EncounterResult, EncounterRunner
 from spiral_avoid.campaign.engines import jobs_for, run_local, run_ray
 from spiral_avoid.campaign.plots import plot_flight, plot_tracks
 from spiral_avoid.campaign.report import summarise, table_markdown, write_csv, write_summary
+from spiral_avoid.campaign.sweep import SWEEP_HELP, sweep_main
 from spiral_avoid.core.errors import SpiralAvoidError
 from spiral_avoid.core.params import load_params
 from spiral_avoid.sim.encounters import MIXES, Encounter, generate_campaign
@@ -42,12 +43,32 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--plots", type=int, default=15, help="encounters per type to plot (default 15, 0 = none)")
     ap.add_argument("--params", type=Path, action="append", help="parameter file(s) (default params/*.yaml)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--sweep", action="append", metavar="KEY=V1,V2,...", help=SWEEP_HELP)
+    ap.add_argument("--overtaking-cue", choices=("truth", "image"), default=None,
+                    help="overtaking cue of the decision: the simulator's ground truth (CAR 162(3) sense) or the "
+                         "one derived from the image (default: avoidance_decision.overtaking_cue of the parameters)")
+    ap.add_argument("--guard", action="store_true",
+                    help="guarded mode, beyond the paper (resolution_supervisor.guard_enabled: true)")
+    ap.add_argument("--literal-turbulence", action="store_true",
+                    help="Table II's turbulence as printed, w_g ~ N(0, I3) rad/s (quadrotor_sim.turbulence_scale: 1.0)")
     return ap
+
+
+def switch_overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    """The parameter overrides the named switches stand for (``{section: {key: value}}``)."""
+    ov: dict[str, dict[str, Any]] = {}
+    if getattr(args, "overtaking_cue", None):
+        ov.setdefault("avoidance_decision", {})["overtaking_cue"] = args.overtaking_cue
+    if getattr(args, "guard", False):
+        ov.setdefault("resolution_supervisor", {})["guard_enabled"] = True
+    if getattr(args, "literal_turbulence", False):
+        ov.setdefault("quadrotor_sim", {})["turbulence_scale"] = 1.0
+    return ov
 
 
 def run_campaign(args: argparse.Namespace) -> dict[str, Any]:
     """Generate, fly, classify and report; returns the summary."""
-    params = load_params(args.params) if args.params else load_params()
+    params = load_params(args.params or None, overrides=switch_overrides(args))
     n = QUICK_ENCOUNTERS if args.quick else args.encounters
     if n < 1:
         raise SpiralAvoidError("--encounters must be >= 1")
@@ -82,6 +103,7 @@ def run_campaign(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed,
         "workers": args.workers,
         "engine": args.engine,
+        "switches": switch_overrides(args),
         "command": "spiral-avoid-campaign " + " ".join(getattr(args, "argv", None) or sys.argv[1:]),
     }
     summary = summarise(avoid, base, wall_s=wall, meta=meta)
@@ -116,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; exit 0 on success, 2 on bad arguments or parameters."""
     args = build_parser().parse_args(argv)
     args.argv = list(argv) if argv is not None else sys.argv[1:]
+    args.switch_overrides = switch_overrides(args)
+    if args.sweep:
+        return sweep_main(args, quick_encounters=QUICK_ENCOUNTERS)
     try:
         summary = run_campaign(args)
     except SpiralAvoidError as exc:
@@ -124,8 +149,21 @@ def main(argv: list[str] | None = None) -> int:
     print((args.out / "table.md").read_text())
     print(f"wall {summary['wall_s']:.1f} s, simulated {summary['sim_s']:.0f} s "
           f"({summary['sim_s_per_wall_s']:.1f} sim-s per wall-s); outputs in {args.out}")
+    print(speed_line(summary))
     print(json.dumps({k: summary[k] for k in ("collision", "non_collision", "risk_ratio")}, default=str)[:2000])
     return 0
+
+
+def speed_line(summary: dict[str, Any]) -> str:
+    """The campaign's speed benchmark: wall time against the 5-minute target, per-flight median/p99."""
+    n = summary["meta"]["encounters"]
+    scaled = summary["wall_s"] * 1000.0 / n if n else float("nan")
+    parts = [f"speed: {summary['wall_s']:.1f} s wall for {n} encounters with {summary['meta']['workers']} workers "
+             f"(target for 1000 with the baseline: <= 300 s; this run scales to {scaled:.0f} s)"]
+    for label, st in (summary.get("flight_wall_s") or {}).items():
+        if st:
+            parts.append(f"{label} flight median {st['median'] * 1e3:.0f} ms, p99 {st['p99'] * 1e3:.0f} ms")
+    return "; ".join(parts)
 
 
 if __name__ == "__main__":
