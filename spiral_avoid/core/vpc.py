@@ -475,8 +475,8 @@ class SphericalVPC:
             return self._fallback(
                 t0, None, f"expected x with {NX} and s_ref with 2 components, got {xa.size} and {sr.size}"
             )
-        if not (np.all(np.isfinite(xa)) and np.all(np.isfinite(sr))):
-            return self._fallback(t0, xa if np.all(np.isfinite(xa)) else None, "non-finite state or reference")
+        if not (np.isfinite(xa).all() and np.isfinite(sr).all()):
+            return self._fallback(t0, xa if np.isfinite(xa).all() else None, "non-finite state or reference")
         if abs(math.sin(xa[3])) < POLE_TOLERANCE:
             return self._fallback(t0, xa, "sigma at a pole: eq. (25) is undefined", status="invalid_input")
         if abs(xa[4]) > math.pi:
@@ -495,7 +495,7 @@ class SphericalVPC:
             )
         out = self._sol.outputs
         w = out["x"]
-        if not np.all(np.isfinite(w)):
+        if not np.isfinite(w).all():
             return self._fail(t0, xa, "solver returned a non-finite solution")
         st = self._sol.buffer.stats()
         status = str(st.get("return_status", ""))
@@ -511,7 +511,7 @@ class SphericalVPC:
         self._pred()
         cost = float(self._pred.outputs["J"][0])
         X = self._pred.outputs["X"].reshape(N + 1, NX).copy()  # column-major 5 x (N+1) == rows
-        if not (math.isfinite(cost) and np.all(np.isfinite(X))):
+        if not (math.isfinite(cost) and np.isfinite(X).all()):
             return self._fail(t0, xa, "non-finite prediction", iterations=iterations, status=status)
         X[:, 4] = np.arctan2(np.sin(X[:, 4]), np.cos(X[:, 4]))
         X[0] = xa

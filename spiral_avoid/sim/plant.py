@@ -284,12 +284,15 @@ class QuadrotorPlant:
             # Velocity loop (PI) in the heading frame -> pitch/roll commands.
             eu = v_ref - (c * vn + s * ve)
             ew = s * vn - c * ve
-            iu = min(max(iu + h * eu, -ilim), ilim)
-            iw = min(max(iw + h * ew, -ilim), ilim)
+            # clamps as comparisons: the same values as min(max(x, -l), l), at a third of the cost
+            iu += h * eu
+            iu = ilim if iu > ilim else (-ilim if iu < -ilim else iu)
+            iw += h * ew
+            iw = ilim if iw > ilim else (-ilim if iw < -ilim else iw)
             th_c = -atan((kp * eu + ki * iu) / g)
-            th_c = min(max(th_c, -tilt), tilt)
+            th_c = tilt if th_c > tilt else (-tilt if th_c < -tilt else th_c)
             ph_c = atan((kp * ew + ki * iw) * cos(th_c) / g)
-            ph_c = min(max(ph_c, -tilt), tilt)
+            ph_c = tilt if ph_c > tilt else (-tilt if ph_c < -tilt else ph_c)
             theta += a_att * (th_c - theta) + rate_y
             phi += a_att * (ph_c - phi) + rate_x
             cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)
