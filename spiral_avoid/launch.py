@@ -161,25 +161,6 @@ def graph_topics() -> list[str]:
     return [t.name for t in topics.ALL_TOPICS if t.publisher in NODES]
 
 
-def overtaking_at_detection(enc: Encounter, params: Mapping[str, Mapping[str, Any]]) -> bool:
-    """The campaign's ground-truth overtaking flag at the nominal first detection (unavoided path).
-
-    In-process the flag is evaluated per frame; avoidance_decision reads it as a parameter at k_d,
-    i.e. at frame ``min_frames_for_rate - 1`` (0.4 s), before which the vehicle flies straight.
-    """
-    from spiral_avoid.campaign.encounter_run import overtaking_flag
-
-    t = (int(params["feature_ingest"]["min_frames_for_rate"]) - 1) * float(params["feature_ingest"]["image_period_s"])
-
-    @dataclass
-    class _Own:
-        position: Any
-        velocity: Any
-
-    own = _Own(enc.own_unavoided_position_at(t), enc.own_velocity_ned)
-    return overtaking_flag(own, enc.intruder_position_at(t), np.asarray(enc.intruder_velocity_ned, dtype=float))
-
-
 # --- the graph's processes -----------------------------------------------------------------------
 
 
@@ -225,7 +206,8 @@ class GraphConfig:
     gcs_port: int = 0
     """UDP port a ground station listens on (``udpin:127.0.0.1:<port>``); 0 = no GCS link."""
     overtaking: bool | None = None
-    """avoidance_decision's overtaking cue; None = the ground-truth flag at detection."""
+    """avoidance_decision's manual overtaking override (``overtaking_override``); None = the node's own cue,
+    derived from the image (the graph has no ground truth)."""
     offboard_port: int | None = None
     """UDP port the bridge listens on (and the sim sends to); None = a free one."""
     sim_overrides: dict[str, Any] = field(default_factory=dict)
@@ -276,9 +258,6 @@ class Graph:
     def overrides(self) -> dict[str, Any]:
         """The launcher's per-node parameters (written as a ROS params file)."""
         cfg = self.cfg
-        overtaking = cfg.overtaking
-        if overtaking is None:
-            overtaking = overtaking_at_detection(cfg.encounter, load_params())
         sim: dict[str, Any] = {
             "encounter_json": cfg.encounter.to_json(),
             "duration_s": float(cfg.fly_s),
@@ -295,8 +274,11 @@ class Graph:
         out: dict[str, Any] = {
             SIM: {"ros__parameters": sim},
             "mavlink_bridge": {"ros__parameters": {"listen_port": self.offboard_port}},
-            "avoidance_decision": {"ros__parameters": {"overtaking": bool(overtaking)}},
         }
+        if cfg.overtaking is not None:
+            out["avoidance_decision"] = {
+                "ros__parameters": {"overtaking_override": True, "overtaking": bool(cfg.overtaking)}
+            }
         if cfg.realtime:
             for node, priority in GRAPH_PRIORITIES.items():
                 out.setdefault(node, {"ros__parameters": {}})["ros__parameters"]["realtime_priority"] = priority
@@ -707,7 +689,8 @@ def sim_data_counts() -> list[tuple[str, str]]:
     from spiral_avoid.nodes import topics
 
     per_instant = (topics.TRUTH_OWN, topics.TRUTH_INTRUDER, topics.TRUTH_RANGE)
-    return [(t.name, "instants") for t in per_instant] + [(topics.CAMERA_BEARING.name, "frames")]
+    return [(t.name, "instants") for t in per_instant] + [(topics.CAMERA_BEARING.name, "frames"),
+                                                          (topics.CAMERA_ANGULAR_SIZE.name, "sizes")]
 
 
 def recording_behind(sim: Mapping[str, str], recorder: Mapping[str, str]) -> list[str]:
@@ -1117,6 +1100,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--gcs-port", type=int, default=0, help="also stream to a ground station on this UDP port")
     ap.add_argument("--quiet", action="store_true", help="no live status line (the start-up lines still go to stderr)")
     ap.add_argument(
+        "--overtaking",
+        choices=("auto", "true", "false"),
+        default="auto",
+        help="overtaking input of the decision: auto = avoidance_decision's cue from the image (default); "
+        "true/false = manual override",
+    )
+    ap.add_argument(
         "--realtime",
         action="store_true",
         help="run the nodes under SCHED_FIFO (needs CAP_SYS_NICE or an rtprio limit; refused = normal scheduling, "
@@ -1164,6 +1154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         record_dir=args.record,
         plot_path=args.plot,
         realtime=bool(args.realtime),
+        overtaking=None if args.overtaking == "auto" else args.overtaking == "true",
     )
     code, rec = run_graph(cfg, quiet=args.quiet, timeout_s=args.timeout)
     print_outcome(rec, sys.stdout)

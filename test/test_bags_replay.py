@@ -136,11 +136,12 @@ def test_missing_input_is_named(flight: tuple[Path, Any], tmp_path: Path, capsys
 def test_features_in_flight_and_replay_bags_carry_the_decision_rates(flight: tuple[Path, Any], tmp_path: Path,
                                                                      capsys: pytest.CaptureFixture[str]) -> None:
     """FEATURES are written exactly as feature_ingest publishes them (effort = [ready, frames, decision
-    sigma_dot, decision gamma_dot, rate std]), so avoidance_decision fed from a bag (``ros2 bag play``)
-    decides on the slow decision rates, as in-process, and not on the controller's fast rates."""
+    sigma_dot, decision gamma_dot, rate std, size ready, size frames, expansion std] with the
+    angular_size entry), so avoidance_decision fed from a bag (``ros2 bag play``) decides on the slow
+    decision rates, as in-process, and not on the controller's fast rates, and sees the same sizes."""
     from spiral_avoid.core.decision import DecisionConfig, decide
     from spiral_avoid.core.params import load_params
-    from spiral_avoid.nodes.conversions import parse_features
+    from spiral_avoid.nodes.conversions import parse_features, parse_features_size
 
     bag_path, log = flight
     code, _, err = replay([str(bag_path), "--out", str(tmp_path / "out")], capsys)
@@ -150,8 +151,10 @@ def test_features_in_flight_and_replay_bags_carry_the_decision_rates(flight: tup
     for path in (bag_path, tmp_path / "out"):
         bag = read_bag(path)
         msgs = [bag.decode(m) for m in bag.on("/avoidance/features")]
-        assert msgs and all(len(m.effort) == 5 for m in msgs), path
+        assert msgs and all(len(m.effort) == 8 and list(m.name) == ["sigma", "gamma", "angular_size"]
+                            for m in msgs), path
         feats = [parse_features(m) for m in msgs]
+        sizes = [parse_features_size(m) for m in msgs]
         first = next(f for f in feats if f.ready)
         # The decision node takes the first ready features: k_d and the decision of the in-process flight.
         assert round(first.t / DT) == log.k_d, path
@@ -162,7 +165,10 @@ def test_features_in_flight_and_replay_bags_carry_the_decision_rates(flight: tup
         assert 0.0 < first.rate_std <= 0.04
         assert max(abs(f.decision_sigma_dot - f.sigma_dot) + abs(f.decision_gamma_dot - f.gamma_dot)
                    for f in feats) > 1e-4  # two filters: the fallback to the fast rates would differ
-        per_bag.append([(f.t, f.decision_sigma_dot, f.decision_gamma_dot, f.rate_std) for f in feats])
+        per_bag.append([(f.t, f.decision_sigma_dot, f.decision_gamma_dot, f.rate_std, z.angular_size_rad,
+                         z.expansion_rate_per_s, z.expansion_std_per_s)
+                        for f, z in zip(feats, sizes, strict=True) if z is not None])
+        assert len(per_bag[-1]) == len(feats)
     # Offline replay writes the same FEATURES as the flight (to rounding: it de-rotates with the recorded
     # attitude quaternion, the flight with the plant's Euler angles).
     assert len(per_bag[0]) == len(per_bag[1])

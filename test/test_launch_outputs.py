@@ -116,9 +116,10 @@ def test_record_into_an_existing_directory_or_plot_to_a_non_png_is_refused(
     assert "expected a .png" in capsys.readouterr().err
 
 
-SIM_REPORT = {"instants": "321", "frames": "80"}
+SIM_REPORT = {"instants": "321", "frames": "80", "sizes": "80"}
 ALL_WRITTEN = {"count:/sim/own/pose": "321", "count:/sim/intruder/pose": "321", "count:/sim/range": "321",
-               "count:/camera/bearing": "80"}
+               "count:/camera/bearing": "80", "count:/camera/angular_size": "80"}
+ALL_SIM = ["/sim/own/pose", "/sim/intruder/pose", "/sim/range", "/camera/bearing", "/camera/angular_size"]
 
 
 @pytest.mark.parametrize(
@@ -128,11 +129,14 @@ ALL_WRITTEN = {"count:/sim/own/pose": "321", "count:/sim/intruder/pose": "321", 
         (SIM_REPORT, {**ALL_WRITTEN, "count:/sim/own/pose": "320"}, ["/sim/own/pose"]),  # the last instant lost
         (SIM_REPORT, {**ALL_WRITTEN, "count:/camera/bearing": "81"}, []),  # more than published: pre-roll extras
         (SIM_REPORT, {k: v for k, v in ALL_WRITTEN.items() if k != "count:/sim/range"}, ["/sim/range"]),
-        (SIM_REPORT, {}, ["/sim/own/pose", "/sim/intruder/pose", "/sim/range", "/camera/bearing"]),  # no report yet
-        ({}, ALL_WRITTEN, ["/sim/own/pose", "/sim/intruder/pose", "/sim/range", "/camera/bearing"]),  # no sim report
-        ({"instants": "x", "frames": "80"}, ALL_WRITTEN, ["/sim/own/pose", "/sim/intruder/pose", "/sim/range"]),
+        (SIM_REPORT, {}, ALL_SIM),  # no report yet
+        ({}, ALL_WRITTEN, ALL_SIM),  # no sim report
+        ({"instants": "x", "frames": "80", "sizes": "80"}, ALL_WRITTEN,
+         ["/sim/own/pose", "/sim/intruder/pose", "/sim/range"]),
+        (SIM_REPORT, {**ALL_WRITTEN, "count:/camera/angular_size": "79"}, ["/camera/angular_size"]),
     ],
-    ids=["complete", "one-missing", "extra", "topic-absent", "no-recorder-report", "no-sim-report", "garbled"],
+    ids=["complete", "one-missing", "extra", "topic-absent", "no-recorder-report", "no-sim-report", "garbled",
+         "size-missing"],
 )
 def test_recording_behind_names_the_sim_topics_the_recorder_lacks(
         sim: dict[str, str], recorder: dict[str, str], behind: list[str]) -> None:
@@ -144,5 +148,5 @@ def test_the_sim_data_counts_name_the_contracts_topics() -> None:
 
     names = {t for t, _ in launch.sim_data_counts()}
     assert names == {topics.TRUTH_OWN.name, topics.TRUTH_INTRUDER.name, topics.TRUTH_RANGE.name,
-                     topics.CAMERA_BEARING.name}
+                     topics.CAMERA_BEARING.name, topics.CAMERA_ANGULAR_SIZE.name}
     assert {t.publisher for t in topics.ALL_TOPICS if t.name in names} == {"quadrotor_sim"}

@@ -200,3 +200,85 @@ def test_a_bearing_is_paired_with_the_attitude_of_its_instant_still_queued_behin
     assert stamp_s(feats[-1].header.stamp) == pytest.approx(t, abs=1e-9)
     assert feats[-1].position[0] == pytest.approx(sigma0, abs=1e-6)
     assert feats[-1].position[1] == pytest.approx(gamma0, abs=1e-6)
+
+
+def size_msg(t: float, theta: float) -> JointState:
+    """CAMERA_ANGULAR_SIZE as quadrotor_sim publishes it (built by hand, so NaN can be sent)."""
+    msg = JointState()
+    msg.header.stamp = time_msg(t)
+    msg.header.frame_id = "camera"
+    msg.name = [topics.SIZE_NAME]
+    msg.position = [theta]
+    return msg
+
+
+def test_sizes_are_paired_with_their_bearing_by_stamp_and_filtered(rig: Rig) -> None:
+    """An intruder closing at 0.3 m/s from 4 m, dead ahead: each frame's size is fused with the bearing of
+    its stamp, also when it arrives after that bearing; bad and unpaired sizes are not fused."""
+    h, node, feats, diags = rig
+    size_m, r0, closing = 0.5, 4.0, 0.3
+    sizes = h.collect(topics.CAMERA_ANGULAR_SIZE, JointState)  # probe-side check that the topic works
+    pub = h.publisher(topics.CAMERA_ANGULAR_SIZE, JointState)
+
+    def theta(t: float) -> float:
+        return 2.0 * math.asin(size_m / (2.0 * (r0 - closing * (t - 3.0))))
+
+    def received() -> int:
+        return counter(diags, NAME, "sizes_received")
+
+    n = 15
+    late = 6  # this frame's size comes after its bearing
+    for i in range(n):
+        t = 3.0 + 0.1 * i
+        h.set_time(t, wait_for=[node])
+        h.publish_attitude(t)
+        assert h.spin_until(lambda t=t: node.attitudes.latest is not None
+                            and node.attitudes.latest.t == pytest.approx(t))
+        if i == 3:  # bad sizes first: rejected alone, the frame goes on with its good size
+            for bad in (math.nan, -0.1, 4.0):
+                pub.publish(size_msg(t, bad))
+            pub.publish(size_msg(t - 5.0, theta(t)))  # stale (bearing_max_age_s = 0.5 s)
+            pub.publish(size_msg(t + 0.05, 0.2))  # no bearing has this stamp: never fused
+            assert h.spin_until(lambda: counter(diags, NAME, "rejected_bad_size") == 3
+                                and counter(diags, NAME, "rejected_stale_size") == 1)
+        if i != late:
+            before = received()
+            pub.publish(size_msg(t, theta(t)))
+            assert h.spin_until(lambda b=before: received() > b)
+        h.publish_bearing(t, [1.0, 0.0, 0.0])
+        assert h.spin_until(lambda k=i + 1: len(feats) >= k)
+        if i == late:
+            pub.publish(size_msg(t, theta(t)))
+            assert h.spin_until(lambda: counter(diags, NAME, "sizes_late") == 1)
+    assert len(sizes) == n + 5
+    for i, msg in enumerate(feats):
+        t = 3.0 + 0.1 * i
+        assert stamp_s(msg.header.stamp) == pytest.approx(t, abs=1e-9)
+        assert list(msg.name) == ["sigma", "gamma", "angular_size"]
+        assert len(msg.position) == len(msg.velocity) == 3 and len(msg.effort) == 8
+        fused = i + 1 - (1 if i >= late else 0) + (1 if i > late else 0)  # the late one counts from the next frame
+        assert msg.effort[6] == fused, i
+    last = feats[-1]
+    t_end = 3.0 + 0.1 * (n - 1)
+    assert last.position[0] == pytest.approx(math.pi / 2, abs=1e-6)  # sigma, gamma unchanged by the size entry
+    assert last.position[1] == pytest.approx(0.0, abs=1e-6)
+    assert last.position[2] == pytest.approx(theta(t_end), rel=0.01)
+    e_true = closing / (r0 - closing * (t_end - 3.0))  # d ln(theta)/dt = -r_dot / r (small theta)
+    assert last.velocity[2] == pytest.approx(e_true, rel=0.1)
+    assert last.effort[5] == 1.0 and 0.0 < last.effort[7] < e_true / 2  # size filter ready, rate std
+    from spiral_avoid.nodes.conversions import parse_features, parse_features_size
+
+    size = parse_features_size(last)
+    assert size is not None and size.ready and size.expansion_rate_per_s == last.velocity[2]
+    assert parse_features(last).sigma == last.position[0]  # the sigma/gamma consumers still parse it
+
+
+def test_a_camera_without_sizes_keeps_the_two_entry_features(rig: Rig) -> None:
+    h, node, feats, _ = rig
+    for i in range(3):
+        send_frame(h, node, 40.0 + 0.1 * i, [1.0, 0.2, 0.1], 0.0, 0.0, 0.0)
+        assert h.spin_until(lambda k=i + 1: len(feats) >= k)
+    assert all(list(m.name) == ["sigma", "gamma"] and len(m.effort) == 5 for m in feats)
+    from spiral_avoid.nodes.conversions import parse_features_size
+
+    assert parse_features_size(feats[-1]) is None

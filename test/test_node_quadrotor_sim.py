@@ -17,6 +17,7 @@ from geometry_msgs.msg import PoseStamped, Vector3Stamped
 from node_harness import Harness, node_status, stamp_s, start_and_interrupt, status_value
 from pymavlink import mavutil
 from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
 from spiral_avoid.core.params import load_params
@@ -34,7 +35,7 @@ from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.quadrotor_sim import QuadrotorSimNode, clock_due_after_data
 from spiral_avoid.sim.camera import CameraConfig, SphericalCamera
 from spiral_avoid.sim.closed_loop import fly
-from spiral_avoid.sim.encounters import EncounterConfig, camera_rng, generate_encounter, plant_rng
+from spiral_avoid.sim.encounters import EncounterConfig, camera_rng, generate_encounter, plant_rng, size_rng
 from spiral_avoid.sim.plant import PlantConfig, QuadrotorPlant
 
 T_S = 0.025
@@ -278,6 +279,7 @@ def test_own_controller_flight_and_camera_match_the_in_process_loop_exactly(harn
     enc = dataclasses.replace(enc, duration_s=2.0)
     own = h.collect(topics.TRUTH_OWN, PoseStamped)
     bearings = h.collect(topics.CAMERA_BEARING, Vector3Stamped)
+    sizes = h.collect(topics.CAMERA_ANGULAR_SIZE, JointState)
     diags = h.collect(topics.DIAGNOSTICS, DiagnosticArray)
     make_sim(h, real_time_factor=8.0, wait_for_offboard=False, encounter_json=enc.to_json(), duration_s=2.0)
     assert h.spin_until(lambda: status_value(sim_status(diags), "phase") == "finished", 20.0)
@@ -291,12 +293,17 @@ def test_own_controller_flight_and_camera_match_the_in_process_loop_exactly(harn
         yaw_rad=enc.own_heading_rad,
         speed_mps=enc.own_speed_mps,
     )
-    camera = SphericalCamera(CameraConfig.from_params(sim_p), camera_rng(enc))
+    camera = SphericalCamera(CameraConfig.from_params(sim_p), camera_rng(enc), size_rng(enc))
     shots: list[np.ndarray] = []
+    size_shots: list[float] = []
 
     def cam(state: Any, intruder: np.ndarray) -> np.ndarray:
         shots.append(camera.observe(state, intruder))
         return shots[-1]
+
+    def size_cam(state: Any, intruder: np.ndarray) -> float:
+        size_shots.append(camera.observe_size(state, intruder))
+        return size_shots[-1]
 
     log = fly(
         plant,
@@ -306,6 +313,7 @@ def test_own_controller_flight_and_camera_match_the_in_process_loop_exactly(harn
         intruder_v=np.asarray(enc.intruder_velocity_ned),
         duration_s=2.0,
         image_period_s=T_I,
+        size_camera=size_cam,
         record=True,
     )
     got = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in own[:80]])
@@ -313,6 +321,12 @@ def test_own_controller_flight_and_camera_match_the_in_process_loop_exactly(harn
     assert len(bearings) == len(shots) == 20
     b = np.array([[m.vector.x, m.vector.y, m.vector.z] for m in bearings])
     assert np.max(np.abs(b - np.asarray(shots))) < 1e-12
+    # the apparent sizes too (same camera model and size_rng stream), one per frame with the frame's stamp
+    assert h.spin_until(lambda: len(sizes) == 20, 5.0), len(sizes)
+    assert [m.name for m in sizes] == [["angular_size"]] * 20 and all(m.header.frame_id == "camera" for m in sizes)
+    assert [stamp_s(m.header.stamp) for m in sizes] == [stamp_s(m.header.stamp) for m in bearings]
+    assert np.max(np.abs(np.array([m.position[0] for m in sizes]) - np.asarray(size_shots))) < 1e-12
+    assert status_value(sim_status(diags), "sizes") == "20"
     assert float(status_value(sim_status(diags), "min_range_m")) == pytest.approx(log.min_range_m, abs=1e-9)
     # Straight and level at v: the unavoided path.
     assert np.max(np.abs(got[-1] - enc.own_unavoided_position_at(79 * T_S))) < 0.05

@@ -16,7 +16,8 @@ Modules:
   :mod:`~spiral_avoid.bags.replay` is ``spiral-avoid-replay``.
 
 Bag contents (topics of :mod:`spiral_avoid.nodes.topics`, standard messages only): the replay
-inputs ``/camera/bearing``, ``/vehicle/attitude``, ``/vehicle/velocity``; ``/clock``; the avoidance
+inputs ``/camera/bearing``, ``/vehicle/attitude``, ``/vehicle/velocity`` and, when the camera reports
+sizes, ``/camera/angular_size``; ``/clock``; the avoidance
 outputs (``/avoidance/*``, ``/vpc/output``, ``/supervisor/*``, ``/setpoint/active``); ground truth
 ``/sim/own/pose``, ``/sim/intruder/pose``, ``/sim/range``; the encounter specification (seed, kind,
 geometry) as the JSON of ``/sim/encounter`` (``std_msgs/String``, latched) and, for bags written

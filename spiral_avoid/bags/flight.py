@@ -6,9 +6,10 @@ base: sim time, the flight starts at t = 0; every message's MCAP log time equals
 control step ``k`` (t = k T_s): ``/clock``, ``/vehicle/attitude`` (Imu, quaternion of the ZYX
 Euler angles, body yaw rate), ``/vehicle/velocity`` (NED), ``/vehicle/pose``, the supervisor's
 ``/setpoint/active`` and ``/supervisor/j_psi`` (when defined), ground truth ``/sim/own/pose``,
-``/sim/intruder/pose`` and ``/sim/range``. Per camera frame: ``/camera/bearing`` and
-``/avoidance/features``. At ``k_d``: ``/avoidance/reference`` and ``/avoidance/decision``; at start and
-on every change: ``/supervisor/mode``; at t = 0: ``/sim/encounter`` (the encounter JSON, when given).
+``/sim/intruder/pose`` and ``/sim/range``. Per camera frame: ``/camera/angular_size`` (when the
+camera reports sizes), ``/camera/bearing`` and ``/avoidance/features``. At ``k_d``:
+``/avoidance/reference`` and ``/avoidance/decision``; at start and on every change:
+``/supervisor/mode``; at t = 0: ``/sim/encounter`` (the encounter JSON, when given).
 ``/vpc/output`` is not written (the in-process pipeline does not expose the predicted headings).
 
 Usage: ``python -m spiral_avoid.bags.flight --encounter collision --seed 3 --out DIR``.
@@ -39,7 +40,8 @@ from spiral_avoid.sim.encounters import Encounter
 FLIGHT_CHUNK_SIZE = 64 * 1024
 """Chunk size of flight bags: small chunks lose little to a truncation."""
 RECORDED_TOPICS = (
-    topics.CLOCK, topics.ATTITUDE, topics.VELOCITY, topics.POSE, topics.CAMERA_BEARING, topics.FEATURES,
+    topics.CLOCK, topics.ATTITUDE, topics.VELOCITY, topics.POSE, topics.CAMERA_ANGULAR_SIZE, topics.CAMERA_BEARING,
+    topics.FEATURES,
     topics.REFERENCE, topics.DECISION, topics.MODE, topics.J_PSI, topics.SETPOINT, topics.TRUTH_OWN,
     topics.TRUTH_INTRUDER, topics.TRUTH_RANGE, topics.ENCOUNTER,
 )
@@ -130,18 +132,23 @@ class RecordingPipeline:
         w.write_msg(topics.TRUTH_RANGE.name, m.Float64(data=float(np.linalg.norm(intr - s.position))), ns)
 
     def on_frame(self, t: float, bearing_cam: Any, roll: float, pitch: float, *,
-                 overtaking: bool = False) -> FeatureEstimate | None:
-        from spiral_avoid.nodes.conversions import features_msg_from_estimate
+                 overtaking: bool | None = False, angular_size_rad: float | None = None,
+                 own_velocity_ned: Any = None) -> FeatureEstimate | None:
+        from spiral_avoid.nodes.conversions import angular_size_msg, features_msg_from_estimate
 
         self._emit_state(t)
+        if angular_size_rad is not None and math.isfinite(angular_size_rad):  # before its bearing, as the sim
+            self.w.write_msg(topics.CAMERA_ANGULAR_SIZE.name, angular_size_msg(t, float(angular_size_rad)), _ns(t))
         b = np.asarray(bearing_cam, dtype=float).reshape(-1)
         msg = self.m.Vector3Stamped()
         msg.header.stamp, msg.header.frame_id = self.m.stamp(t), "camera"
         msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in b)
         self.w.write_msg(topics.CAMERA_BEARING.name, msg, _ns(t))
-        est = self.inner.on_frame(t, bearing_cam, roll, pitch, overtaking=overtaking)
-        if est is not None:  # exactly what feature_ingest publishes (decision rates and rate std included)
-            self.w.write_msg(topics.FEATURES.name, features_msg_from_estimate(est), _ns(t))
+        est = self.inner.on_frame(t, bearing_cam, roll, pitch, overtaking=overtaking,
+                                  angular_size_rad=angular_size_rad, own_velocity_ned=own_velocity_ned)
+        if est is not None:  # exactly what feature_ingest publishes (decision rates, rate std, size included)
+            msg = features_msg_from_estimate(est, self.inner.size_estimate(t))
+            self.w.write_msg(topics.FEATURES.name, msg, _ns(t))
         return est
 
     def control_step(self, k: int, t: float, z_dot: float, psi: float, omega: float) -> ControlRecord:
@@ -159,7 +166,8 @@ class RecordingPipeline:
             psi_kd = float(self.inner.supervisor.psi_kd or 0.0)
             ref = joint_state(t, topics.REFERENCE_NAMES, (d.sigma_ref, d.gamma_ref, psi_kd))
             w.write_msg(topics.REFERENCE.name, ref, ns)
-            st = decision_status(d, psi_kd=psi_kd, k_d_s=t, overtaking=bool(self.inner.overtaking))
+            st = decision_status(d, psi_kd=psi_kd, k_d_s=t, overtaking=bool(self.inner.overtaking_used),
+                                 source=self.inner.overtaking_source, cue=self.inner.image_cue)
             w.write_msg(topics.DECISION.name, st, ns)
         if rec.mode is not self.mode:
             self.mode = rec.mode
@@ -183,6 +191,7 @@ def record_flight(
     duration_s: float,
     image_period_s: float,
     overtaking: Callable[[Any, NDArray[np.float64]], bool] | None = None,
+    size_camera: Callable[[Any, NDArray[np.float64]], float] | None = None,
     encounter: Encounter | None = None,
     record: bool = True,
 ) -> FlightLog:
@@ -198,7 +207,8 @@ def record_flight(
         rp = RecordingPipeline(pipeline, plant, writer, intruder_p0=intruder_p0, intruder_v=intruder_v,
                                encounter=encounter)
         log = fly(plant, camera, cast(AvoidancePipeline, rp), intruder_p0=intruder_p0, intruder_v=intruder_v,
-                  duration_s=duration_s, image_period_s=image_period_s, overtaking=overtaking, record=record)
+                  duration_s=duration_s, image_period_s=image_period_s, overtaking=overtaking,
+                  size_camera=size_camera, record=record)
     except BaseException:
         writer.close()
         raise
@@ -214,22 +224,21 @@ def record_encounter(enc: Encounter, out: str | Path, *, runner: Any = None, avo
     """
     from spiral_avoid.campaign.encounter_run import EncounterRunner, overtaking_flag
     from spiral_avoid.sim.camera import SphericalCamera
-    from spiral_avoid.sim.encounters import camera_rng, plant_rng
+    from spiral_avoid.sim.encounters import camera_rng, plant_rng, size_rng
     from spiral_avoid.sim.plant import QuadrotorPlant
 
     r = runner if runner is not None else EncounterRunner()
     plant = QuadrotorPlant(r.plant_cfg, plant_rng(enc), position_ned=enc.own_position_ned,
                            yaw_rad=enc.own_heading_rad, speed_mps=enc.own_speed_mps)
-    camera = SphericalCamera(r.camera_cfg, camera_rng(enc))
-    pipeline = AvoidancePipeline(r.params, avoidance=avoidance, vpc=r.vpc)
+    camera = SphericalCamera(r.camera_cfg, camera_rng(enc), size_rng(enc))
+    pipeline = AvoidancePipeline(r.params, avoidance=avoidance, vpc=r.vpc, overtaking_cue=r.overtaking_cue)
     vt = np.asarray(enc.intruder_velocity_ned, dtype=float)
-    flag = overtaking_flag(enc.own_heading_rad, enc.own_speed_mps)
     return record_flight(
         out, plant, camera.observe, pipeline,
         intruder_p0=np.asarray(enc.intruder_position_ned, dtype=float), intruder_v=vt,
         duration_s=enc.duration_s if duration_s is None else float(duration_s),
         image_period_s=r.camera_cfg.image_period_s,
-        overtaking=lambda s, p: bool(flag(s, p, vt)), encounter=enc,
+        overtaking=lambda s, p: overtaking_flag(s, p, vt), size_camera=camera.observe_size, encounter=enc,
     )
 
 

@@ -7,7 +7,8 @@ and stops them afterwards. No simulator or MAVLink bridge may run: they publish 
 
 Timing: sim time is the inputs' header-stamp time base. For each control step ``t_k = k T_s``
 the replayer publishes the recorded input messages stamped in ``(t_{k-1}, t_k]`` (the original
-CDR bytes; attitude and velocity before the camera frame of the same stamp), waits until
+CDR bytes; attitude, velocity and the apparent size, when the bag has sizes, before the camera
+frame of the same stamp), waits until
 ``feature_ingest`` has published the features of a frame among them (and, for the first ready
 features, until ``avoidance_decision`` has published the reference), then publishes
 ``/clock = t_k``, which runs the nodes' control timers, and waits until the supervisor's setpoint
@@ -55,7 +56,9 @@ The replay paces ``/clock`` itself and waits for each step's outputs, so the sup
 for the VPC output of its own step much longer than in flight (half a control period); kept below
 :data:`STEP_WAIT_S` so that the supervisor, not the replayer, gives up first."""
 # Subscriptions the four nodes make on the replayed topics (see each node's docstring).
-EXPECTED_SUBSCRIBERS = {topics.CAMERA_BEARING.name: 1, topics.ATTITUDE.name: 3, topics.VELOCITY.name: 2}
+EXPECTED_SUBSCRIBERS = {topics.CAMERA_BEARING.name: 1, topics.ATTITUDE.name: 3, topics.VELOCITY.name: 3}
+SIZE_SUBSCRIBERS = 1
+"""Subscriptions on ``/camera/angular_size`` (feature_ingest), awaited when the bag has sizes."""
 EXPECTED_PUBLISHERS = (topics.FEATURES.name, topics.REFERENCE.name, topics.SETPOINT.name, topics.MODE.name)
 
 
@@ -74,15 +77,18 @@ class GraphResult:
     last second; the nodes are fresh for each replay, so the count is this replay's)."""
 
 
-def start_node_processes(*, overtaking: bool, params_files: Sequence[str] = ()) -> list[subprocess.Popen[bytes]]:
-    """Start the four avoidance nodes (``use_sim_time``) as child processes; stdout/stderr discarded."""
+def start_node_processes(*, overtaking: bool | None, params_files: Sequence[str] = ()) -> list[subprocess.Popen[bytes]]:
+    """Start the four avoidance nodes (``use_sim_time``) as child processes; stdout/stderr discarded.
+
+    ``overtaking`` True or False is avoidance_decision's manual override; None leaves it to the image cue.
+    """
     procs: list[subprocess.Popen[bytes]] = []
     for name in NODE_MODULES:
         ros_args = ["--ros-args", "-p", "use_sim_time:=true"]
         for f in params_files:
             ros_args += ["--params-file", str(f)]
-        if name == "avoidance_decision" and overtaking:
-            ros_args += ["-p", "overtaking:=true"]
+        if name == "avoidance_decision" and overtaking is not None:
+            ros_args += ["-p", "overtaking_override:=true", "-p", f"overtaking:={str(overtaking).lower()}"]
         if name == "resolution_supervisor":
             ros_args += ["-p", f"vpc_output_wait_s:={SUPERVISOR_WAIT_S}"]
         procs.append(subprocess.Popen(
@@ -111,6 +117,8 @@ def _decision_dict(msg: Any) -> dict[str, Any]:
     out: dict[str, Any] = {k: values.get(k) for k in
                            ("branch", "colatitude_branch", "azimuth_branch", "colatitude_rule", "azimuth_rule")}
     out["explanation"] = msg.message
+    for k in ("overtaking", "overtaking_source", "overtaking_reason"):
+        out[k] = values.get(k)
     for k in ("sigma_ref", "gamma_ref", "psi_kd"):
         try:
             out[k] = float(values[k])
@@ -120,9 +128,10 @@ def _decision_dict(msg: Any) -> dict[str, Any]:
 
 
 def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, start_nodes: bool = False,
-                 settle_s: float = 2.0, discovery_timeout_s: float = 30.0, overtaking: bool = False,
+                 settle_s: float = 2.0, discovery_timeout_s: float = 30.0, overtaking: bool | None = None,
                  params_files: Sequence[str] = ()) -> GraphResult:
-    """Replay ``inputs`` through the running graph (see the module docstring)."""
+    """Replay ``inputs`` through the running graph (see the module docstring); ``overtaking`` True or False
+    is the manual override of nodes started here (``start_nodes``), None the image cue."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from rclpy.context import Context
@@ -156,7 +165,10 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
     try:
         clock_pub = node.create_publisher(Clock, topics.CLOCK.name, topics.qos_for(topics.CLOCK))
         pubs = {t.name: node.create_publisher(msg_class(t.type_name), t.name, topics.qos_for(t))
-                for t in (topics.CAMERA_BEARING, topics.ATTITUDE, topics.VELOCITY)}
+                for t in (topics.CAMERA_BEARING, topics.ATTITUDE, topics.VELOCITY, topics.CAMERA_ANGULAR_SIZE)}
+        expected = dict(EXPECTED_SUBSCRIBERS)
+        if inputs.sizes:
+            expected[topics.CAMERA_ANGULAR_SIZE.name] = SIZE_SUBSCRIBERS
 
         def keep(topic: str, msg: Any, stamped: bool) -> None:
             with lock:
@@ -250,7 +262,7 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
         start_ns = max(0, (k0 - 1) * dt_ns)
         while True:
             publish_clock(start_ns)
-            missing = [n for n, want in EXPECTED_SUBSCRIBERS.items() if pubs[n].get_subscription_count() < want]
+            missing = [n for n, want in expected.items() if pubs[n].get_subscription_count() < want]
             missing += [f"a publisher of {n}" for n in EXPECTED_PUBLISHERS if node.count_publishers(n) < 1]
             if not missing:
                 break
@@ -265,10 +277,11 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
             time.sleep(0.1)
         time.sleep(0.5)  # let the nodes' clocks and latched subscriptions settle
 
-        # At equal stamps the attitude and velocity go first, so a frame finds its attitude.
+        # At equal stamps the attitude, velocity and size go first, so a frame finds its attitude and size.
         streams = [(ns, 0, topics.ATTITUDE.name, m.data) for ns, _, m in inputs.attitudes]
         streams += [(ns, 1, topics.VELOCITY.name, m.data) for ns, _, m in inputs.velocities]
-        streams += [(ns, 2, topics.CAMERA_BEARING.name, m.data) for ns, _, m in inputs.bearings]
+        streams += [(ns, 2, topics.CAMERA_ANGULAR_SIZE.name, m.data) for ns, _, m in inputs.sizes]
+        streams += [(ns, 3, topics.CAMERA_BEARING.name, m.data) for ns, _, m in inputs.bearings]
         streams.sort(key=lambda e: (e[0], e[1]))
         si = 0
         wall0 = time.monotonic()

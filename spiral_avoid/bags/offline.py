@@ -1,7 +1,9 @@
 """Replay inputs: extraction from a bag, and offline replay through the core pipeline.
 
-Inputs (after remapping) are ``/camera/bearing``, ``/vehicle/attitude`` and ``/vehicle/velocity``.
-Their time base is the header stamp (the instant the value belongs to; sim time for bags of this
+Inputs (after remapping) are ``/camera/bearing``, ``/vehicle/attitude`` and ``/vehicle/velocity``,
+and ``/camera/angular_size`` when the bag has it (optional: bags from before it existed, or from a
+camera without sizes, replay without it and the image overtaking cue says ``no_size``). Their
+time base is the header stamp (the instant the value belongs to; sim time for bags of this
 project); a topic whose stamps are all zero (never stamped) uses its MCAP log times instead.
 
 Offline replay drives :class:`~spiral_avoid.core.pipeline.AvoidancePipeline` exactly as the
@@ -11,7 +13,10 @@ step every camera frame stamped at or before ``t_k`` is fused, de-rotated with t
 nearest its stamp (within ``attitude_max_age_s``, as ``feature_ingest`` pairs them; offline, every
 recorded sample is available, so a frame the live node rejected because its attitude had not
 arrived yet is fused here); the step uses
-the latest attitude (heading, yaw rate) and velocity (z_dot) stamped at or before ``t_k``. Frame
+the latest attitude (heading, yaw rate) and velocity (z_dot) stamped at or before ``t_k``. A frame
+also takes the apparent size of its own stamp (as ``feature_ingest`` pairs them) and the latest
+velocity (NED) stamped at or before it, for the image overtaking cue: bags carry no ground truth,
+so the decision uses the image cue, or the manual value when overridden. Frame
 stamps within 1 us of the control grid are snapped onto it, so a bag of an in-process flight
 replays to the same numbers. No wall clock is involved: the result depends on the bag only.
 """
@@ -29,15 +34,19 @@ from spiral_avoid.bags.reader import Bag, BagMessage, decode
 from spiral_avoid.bags.schemas import SchemaError, normalize_type, schema_mismatch
 from spiral_avoid.core.decision import Decision
 from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.image_cue import ImageCue
 from spiral_avoid.core.pipeline import AvoidancePipeline, ControlRecord
 from spiral_avoid.core.rates import FeatureEstimate
+from spiral_avoid.core.size_rate import SizeEstimate
 from spiral_avoid.core.supervisor import Mode
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.conversions import Attitude, parse_attitude, parse_velocity
+from spiral_avoid.nodes.conversions import Attitude, parse_angular_size, parse_attitude, parse_velocity_ned
 
 REQUIRED = (topics.CAMERA_BEARING, topics.ATTITUDE, topics.VELOCITY)
+OPTIONAL = (topics.CAMERA_ANGULAR_SIZE,)
+"""Inputs used when the bag has them."""
 USED = frozenset(t.name for t in (
-    *REQUIRED, topics.DECISION, topics.REFERENCE, topics.SETPOINT, topics.MODE, topics.DIAGNOSTICS,
+    *REQUIRED, *OPTIONAL, topics.DECISION, topics.REFERENCE, topics.SETPOINT, topics.MODE, topics.DIAGNOSTICS,
     topics.ENCOUNTER, topics.TRUTH_OWN, topics.TRUTH_INTRUDER, topics.TRUTH_RANGE,
 ))
 """Topics a replay reads: the inputs, the recorded outputs it compares with, ground truth; others are ignored."""
@@ -78,6 +87,10 @@ class Inputs:
     source_topic: dict[str, str]
     rejected: dict[str, int] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
+    sizes: list[tuple[int, float, BagMessage]] = field(default_factory=list)
+    """``/camera/angular_size``: (stamp ns, theta rad, message), sorted; empty when the bag has none."""
+    own_velocities: list[tuple[int, tuple[float, float, float]]] = field(default_factory=list)
+    """The velocities' full NED vectors (m/s), in the order of :attr:`velocities`."""
 
     @property
     def first_ns(self) -> int:
@@ -158,7 +171,9 @@ def load_inputs(bag: Bag, mapping: Mapping[str, str] | None = None) -> Inputs:
                 elif t is topics.ATTITUDE:
                     inp.attitudes.append((ns, parse_attitude(msg), m))
                 else:
-                    inp.velocities.append((ns, parse_velocity(msg)[1], m))
+                    v = parse_velocity_ned(msg)[1]
+                    inp.velocities.append((ns, v[2], m))
+                    inp.own_velocities.append((ns, v))
             except InvalidInputError:
                 inp.rejected[t.name] = inp.rejected.get(t.name, 0) + 1
     for name, n in undecodable.items():
@@ -172,11 +187,40 @@ def load_inputs(bag: Bag, mapping: Mapping[str, str] | None = None) -> Inputs:
         inp.problems.append(f"{n} messages on {inp.source_topic[name]} hold NaN/inf or a zero quaternion; skipped")
     for seq in (inp.bearings, inp.attitudes, inp.velocities):
         seq.sort(key=lambda e: e[0])
+    inp.own_velocities.sort(key=lambda e: e[0])
+    _load_sizes(bag, source, inp)
     if not inp.bearings or not inp.attitudes or not inp.velocities:
         empty = [t.name for t, seq in zip(REQUIRED, (inp.bearings, inp.attitudes, inp.velocities), strict=True)
                  if not seq]
         raise ReplayInputError(f"no usable messages on {', '.join(empty)}")
     return inp
+
+
+def _load_sizes(bag: Bag, source: Mapping[str, str], inp: Inputs) -> None:
+    """Decode the optional ``/camera/angular_size`` into ``inp.sizes``; problems are noted, never raised."""
+    t = topics.CAMERA_ANGULAR_SIZE
+    name = source.get(t.name)
+    if name is None or bag.topics[name].count == 0:
+        return
+    try:
+        check_topic(bag, name, t)
+    except ReplayInputError as exc:
+        inp.problems.append(f"{exc}; replayed without apparent sizes")
+        return
+    inp.source_topic[t.name] = name
+    inp.counts[t.name] = bag.topics[name].count
+    bad = 0
+    for m in bag.on(name):
+        try:
+            msg = decode(bag.topics[m.topic].msgtype, m.data)
+            stamp, theta = parse_angular_size(msg)
+        except (SchemaError, InvalidInputError):
+            bad += 1
+            continue
+        inp.sizes.append((stamp_ns(msg) if stamp > 0.0 else m.log_time_ns, theta, m))
+    if bad:
+        inp.problems.append(f"{bad} of {inp.counts[t.name]} messages on {name} are not valid sizes; skipped")
+    inp.sizes.sort(key=lambda e: e[0])
 
 
 # --- offline replay ----------------------------------------------------------------------------
@@ -188,6 +232,7 @@ class FrameOut:
 
     t: float
     estimate: FeatureEstimate | None
+    size: SizeEstimate | None = None
 
 
 @dataclass
@@ -201,7 +246,11 @@ class ReplayResult:
     k_d: int | None
     k_s: int | None
     psi_kd: float | None
-    overtaking: bool
+    overtaking: bool | None
+    """The overtaking value the decision used (None without a decision)."""
+    overtaking_source: str
+    """image, or override ('' without a decision)."""
+    image_cue: ImageCue | None
     frames_accepted: int
     frames_rejected: int
     rejections: list[str]
@@ -235,16 +284,30 @@ def _nearest_attitude(atts: list[tuple[int, Attitude, BagMessage]], stamps: np.n
     return best[1]
 
 
-def replay_offline(inputs: Inputs, params: Mapping[str, Mapping[str, Any]], *, overtaking: bool = False,
+def _with_override(params: Mapping[str, Mapping[str, Any]], overtaking: bool | None) -> Mapping[str, Mapping[str, Any]]:
+    """``params`` with ``avoidance_decision``'s manual overtaking override set when ``overtaking`` is not None."""
+    if overtaking is None:
+        return params
+    section = {**params["avoidance_decision"], "overtaking_override": True, "overtaking": bool(overtaking)}
+    return {**params, "avoidance_decision": section}
+
+
+def replay_offline(inputs: Inputs, params: Mapping[str, Mapping[str, Any]], *, overtaking: bool | None = None,
                    vpc: Any = None) -> ReplayResult:
-    """Run the inputs through a fresh :class:`AvoidancePipeline` (see the module docstring)."""
-    pipe = AvoidancePipeline(params, vpc=vpc)
+    """Run the inputs through a fresh :class:`AvoidancePipeline` (see the module docstring).
+
+    ``overtaking``: None decides with the image cue (or the parameters' manual override); True or
+    False overrides it.
+    """
+    pipe = AvoidancePipeline(_with_override(params, overtaking), vpc=vpc, overtaking_cue="image")
     dt = pipe.dt
     dt_ns = round(dt * 1e9)
     k0 = -(-inputs.first_ns // dt_ns)
     k_end = inputs.last_ns // dt_ns
     att_stamps = np.array([a[0] for a in inputs.attitudes], dtype=np.int64)
     vel_stamps = np.array([v[0] for v in inputs.velocities], dtype=np.int64)
+    own_vel_stamps = np.array([v[0] for v in inputs.own_velocities], dtype=np.int64)
+    sizes = {ns: theta for ns, theta, _ in inputs.sizes}
     records: list[ControlRecord] = []
     frames: list[FrameOut] = []
     fi = 0
@@ -264,7 +327,10 @@ def replay_offline(inputs: Inputs, params: Mapping[str, Mapping[str, Any]], *, o
                     pipe.counters.rejections.append(f"t={tf:.3f}: no attitude within {ATTITUDE_MAX_AGE_S} s")
                 frames.append(FrameOut(tf, None))
                 continue
-            frames.append(FrameOut(tf, pipe.on_frame(tf, vec, att.roll, att.pitch, overtaking=overtaking)))
+            iw = int(np.searchsorted(own_vel_stamps, f_ns, side="right")) - 1
+            est = pipe.on_frame(tf, vec, att.roll, att.pitch, overtaking=None, angular_size_rad=sizes.get(f_ns),
+                                own_velocity_ned=inputs.own_velocities[iw][1] if iw >= 0 else None)
+            frames.append(FrameOut(tf, est, pipe.size_estimate(tf) if inputs.sizes else None))
         ia = int(np.searchsorted(att_stamps, t_ns, side="right")) - 1
         iv = int(np.searchsorted(vel_stamps, t_ns, side="right")) - 1
         psi = omega = z_dot = math.nan
@@ -282,7 +348,9 @@ def replay_offline(inputs: Inputs, params: Mapping[str, Mapping[str, Any]], *, o
         k_d=pipe.k_d,
         k_s=pipe.k_s,
         psi_kd=pipe.supervisor.psi_kd,
-        overtaking=overtaking,
+        overtaking=pipe.overtaking_used,
+        overtaking_source=pipe.overtaking_source,
+        image_cue=pipe.image_cue,
         frames_accepted=pipe.counters.frames_accepted,
         frames_rejected=pipe.counters.frames_rejected,
         rejections=list(pipe.counters.rejections),

@@ -4,8 +4,12 @@
 written by ``ros2 bag record`` on a Jazzy machine work as long as they carry the inputs
 ``/camera/bearing`` (``geometry_msgs/Vector3Stamped``), ``/vehicle/attitude`` (``sensor_msgs/Imu``)
 and ``/vehicle/velocity`` (``geometry_msgs/TwistStamped``) under these names or remapped with
-``--map /recorded:/expected``. Other topics are ignored (ground truth and the encounter record are
-copied to the output bag).
+``--map /recorded:/expected``, and ``/camera/angular_size`` (``sensor_msgs/JointState``) when the bag
+has it. Other topics are ignored (ground truth and the encounter record are copied to the output bag).
+
+Overtaking: ``--overtaking auto`` (default) decides with the image cue, as the node graph does
+(from the recorded apparent sizes; a bag without them gives ``no_size``, i.e. not overtaking);
+``true`` or ``false`` is the manual override (``avoidance_decision.overtaking_override``).
 
 Modes:
 
@@ -36,6 +40,7 @@ from typing import Any
 
 from spiral_avoid.bags.contract import TRUTH, contract_qos
 from spiral_avoid.bags.offline import (
+    OPTIONAL,
     REQUIRED,
     Inputs,
     ReplayInputError,
@@ -142,15 +147,15 @@ def encounter_start_s(bag: Bag) -> float | None:
     return None
 
 
-def overtaking_choice(choice: str, recorded: Outputs) -> bool:
-    """``--overtaking``: ``auto`` takes the recorded decision's ``overtaking`` value (else false)."""
+def overtaking_choice(choice: str) -> bool | None:
+    """``--overtaking``: ``auto`` -> None (the image cue decides), ``true`` / ``false`` -> the manual override."""
     if choice == "auto":
-        return recorded.decision_values.get("overtaking", "false").lower() == "true"
+        return None
     return choice == "true"
 
 
 def build_report(*, bag: Bag, bag_arg: str, mode: str, inputs: Inputs, ignored: list[str], replayed: Outputs,
-                 recorded: Outputs, dt: float, decision: dict[str, Any] | None, overtaking: bool,
+                 recorded: Outputs, dt: float, decision: dict[str, Any] | None, overtaking: bool | None,
                  frames: Mapping[str, int], problems: list[str], thrust_tol: float, yaw_rate_tol: float,
                  extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The report as one JSON-friendly dict (no wall-clock values)."""
@@ -219,8 +224,12 @@ def write_replay_bag(out: Path, *, bag: Bag, inputs: Inputs, outputs: list[tuple
         for t in REQUIRED:
             info = bag.topics[inputs.source_topic[t.name]]
             w.add_topic(t.name, t.type_name, offered_qos=contract_qos(t), definition=info.definition or None)
+        for t in OPTIONAL:
+            if t.name in inputs.source_topic:
+                info = bag.topics[inputs.source_topic[t.name]]
+                w.add_topic(t.name, t.type_name, offered_qos=contract_qos(t), definition=info.definition or None)
         seq_inputs = ((topics.CAMERA_BEARING, inputs.bearings), (topics.ATTITUDE, inputs.attitudes),
-                      (topics.VELOCITY, inputs.velocities))
+                      (topics.VELOCITY, inputs.velocities), (topics.CAMERA_ANGULAR_SIZE, inputs.sizes))
         for t, items in seq_inputs:
             for ns, _, m in items:
                 entries.append((ns, seq, t.name, m.data))
@@ -260,8 +269,8 @@ def offline_outputs(res: ReplayResult) -> list[tuple[int, str, Any]]:
     out: list[tuple[int, str, Any]] = []
     for f in res.frames:
         e = f.estimate
-        if e is not None:  # as feature_ingest publishes them: decision rates and rate std included
-            out.append((_ns(f.t), topics.FEATURES.name, features_msg_from_estimate(e)))
+        if e is not None:  # as feature_ingest publishes them: decision rates, rate std and size included
+            out.append((_ns(f.t), topics.FEATURES.name, features_msg_from_estimate(e, f.size)))
     prev: Mode | None = None
     for r in res.records:
         ns = _ns(r.t)
@@ -271,7 +280,8 @@ def offline_outputs(res: ReplayResult) -> list[tuple[int, str, Any]]:
             out.append((ns, topics.REFERENCE.name,
                         joint_state(r.t, topics.REFERENCE_NAMES, (d.sigma_ref, d.gamma_ref, psi_kd))))
             out.append((ns, topics.DECISION.name,
-                        decision_status(d, psi_kd=psi_kd, k_d_s=r.t, overtaking=res.overtaking)))
+                        decision_status(d, psi_kd=psi_kd, k_d_s=r.t, overtaking=bool(res.overtaking),
+                                        source=res.overtaking_source, cue=res.image_cue)))
         if r.mode is not prev:
             out.append((ns, topics.MODE.name, String(data=r.mode.value)))
             prev = r.mode
@@ -309,7 +319,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--params", action="append", default=[], metavar="FILE.yaml",
                     help="parameter file layered over the package defaults (repeatable)")
     ap.add_argument("--overtaking", choices=("auto", "true", "false"), default="auto",
-                    help="overtaking cue for the decision (auto: the recorded decision's value, else false)")
+                    help="overtaking input of the decision (auto: the image cue, from the recorded apparent sizes; "
+                         "true/false: manual override)")
     ap.add_argument("--thrust-tol", type=float, default=THRUST_TOL_N, help="N, for the verdict")
     ap.add_argument("--yaw-rate-tol", type=float, default=YAW_RATE_TOL_RADPS, help="rad/s, for the verdict")
     ap.add_argument("--start-nodes", action="store_true",
@@ -333,28 +344,34 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int, str | None]:
     source, _, ignored = resolve_topics(bag, mapping)
     inputs = load_inputs(bag, mapping)
     recorded = recorded_outputs(bag, dt, source)
-    overtaking = overtaking_choice(args.overtaking, recorded)
+    override = overtaking_choice(args.overtaking)
     problems = list(bag.problems) + inputs.problems
     if args.mode == "offline":
         unused = node_local_keys(args.params)
         if unused:
             problems.append(f"offline replay runs the core stages with the shared parameters only; "
                             f"not used (they configure the nodes, --mode graph): {', '.join(unused)}")
-        res = replay_offline(inputs, params, overtaking=overtaking)
+        res = replay_offline(inputs, params, overtaking=override)
         replayed = replayed_outputs(res)
         outputs = offline_outputs(res)
         decision = decision_dict(res)
         frames = {"accepted": res.frames_accepted, "rejected": res.frames_rejected}
-        extra: dict[str, Any] = {}
+        overtaking = res.overtaking
+        extra: dict[str, Any] = {"overtaking_override": override, "overtaking_source": res.overtaking_source,
+                                 "overtaking_image": None if res.image_cue is None else res.image_cue.as_dict()}
     else:
         from spiral_avoid.bags.graph import replay_graph
 
         g = replay_graph(inputs, bag, dt=dt, rate=args.rate, start_nodes=args.start_nodes, settle_s=args.settle,
-                         discovery_timeout_s=args.discovery_timeout, overtaking=overtaking, params_files=args.params)
+                         discovery_timeout_s=args.discovery_timeout, overtaking=override, params_files=args.params)
         replayed, outputs, decision = g.outputs, g.messages, g.decision
         frames = {"features": g.features}
         problems += g.problems
-        extra = {"rate": args.rate, "supervisor_waits_expired": g.supervisor_waits_expired}
+        ov = None if decision is None else decision.get("overtaking")
+        overtaking = None if ov is None else ov == "true"
+        extra = {"rate": args.rate, "supervisor_waits_expired": g.supervisor_waits_expired,
+                 "overtaking_override": override,
+                 "overtaking_source": None if decision is None else decision.get("overtaking_source")}
     report = build_report(bag=bag, bag_arg=args.bag, mode=args.mode, inputs=inputs, ignored=ignored,
                           replayed=replayed, recorded=recorded, dt=dt, decision=decision, overtaking=overtaking,
                           frames=frames, problems=problems, thrust_tol=args.thrust_tol,

@@ -32,8 +32,11 @@ SUPERVISOR_VPC_KEYS = ("q_weights", "thrust_min_n", "thrust_max_n", "yaw_rate_cm
 """``vpc_controller`` keys the supervisor declares too (L = max Q, the command bounds)."""
 REGULAR_VPC_KEYS = ("thrust_min_n", "thrust_max_n", "yaw_rate_cmd_max_radps")
 """``vpc_controller`` bounds that regular control (bridge, simulator) uses too."""
-REGULAR_SUPERVISOR_KEYS = tuple(k for k in SCHEMA["resolution_supervisor"] if k not in ("lambda", "epsilon"))
-"""``resolution_supervisor`` keys of regular control, declared by the bridge and the simulator too."""
+REGULAR_SUPERVISOR_KEYS = tuple(
+    k for k in SCHEMA["resolution_supervisor"] if k not in ("lambda", "epsilon") and not k.startswith("guard_")
+)
+"""``resolution_supervisor`` keys of regular control, declared by the bridge and the simulator too (not the
+stopping criterion's lambda and epsilon, nor the in-process guard's ``guard_*`` keys)."""
 
 REGULAR_CONTROL: dict[str, ParamSpec] = {
     **{k: SCHEMA["resolution_supervisor"][k] for k in REGULAR_SUPERVISOR_KEYS},
@@ -55,10 +58,10 @@ LOCAL_SCHEMA: dict[str, dict[str, ParamSpec]] = {
         "diagnostics_period_s": DIAGNOSTICS_PERIOD,
     },
     "avoidance_decision": {
-        "overtaking": ParamSpec(
-            "bool", doc="the intruder is being overtaken (qualitative size-rate cue); read at k_d", read_only=False
-        ),
         "attitude_max_age_s": ParamSpec("float", 0.0, 10.0, "s", "max |attitude stamp - features stamp| for psi_kd"),
+        "velocity_max_age_s": ParamSpec(
+            "float", 0.0, 10.0, "s", "max |velocity stamp - features stamp| for the image overtaking cue"
+        ),
         "features_max_age_s": ParamSpec("float", 0.0, 60.0, "s", "features older than this (node clock) are stale"),
         "diagnostics_period_s": DIAGNOSTICS_PERIOD,
     },

@@ -14,6 +14,7 @@ the direction of flight is the direction of the velocity).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -32,11 +33,49 @@ def _vec3(name: str, v: ArrayLike) -> np.ndarray:
     return a
 
 
+@dataclass(frozen=True)
+class OvertakingGeometry:
+    """The three conditions of :func:`is_overtaking`, each on its own (for explanations and logs).
+
+    ``has_heading`` is False when the intruder has no horizontal direction of flight (or the two
+    positions coincide); then none of the others is meaningful and they are all False.
+    """
+
+    has_heading: bool
+    behind: bool
+    in_cone: bool
+    closing: bool
+
+    @property
+    def overtaking(self) -> bool:
+        """All conditions hold."""
+        return self.has_heading and self.behind and self.in_cone and self.closing
+
+
+def overtaking_geometry(own_position: ArrayLike, own_velocity: ArrayLike,
+                        intruder_position: ArrayLike, intruder_velocity: ArrayLike) -> OvertakingGeometry:
+    """The conditions of :func:`is_overtaking` evaluated one by one (NED, m, m/s); raises ValueError
+    on anything but 3 finite numbers per vector."""
+    p_o, v_o = _vec3("own_position", own_position), _vec3("own_velocity", own_velocity)
+    p_i, v_i = _vec3("intruder_position", intruder_position), _vec3("intruder_velocity", intruder_velocity)
+    horizontal = math.hypot(float(v_i[0]), float(v_i[1]))
+    rel = p_o - p_i
+    r = float(np.linalg.norm(rel))
+    if horizontal < MIN_HEADING_SPEED_MPS or r == 0.0:
+        return OvertakingGeometry(False, False, False, False)
+    x_int = np.array([v_i[0] / horizontal, v_i[1] / horizontal, 0.0])
+    y_int = np.array([-x_int[1], x_int[0], 0.0])
+    behind = float(rel @ x_int) < 0.0
+    in_cone = abs(float(rel @ y_int)) < math.sin(OVERTAKING_HALF_ANGLE_RAD) * r
+    closing = float(rel @ (v_o - v_i)) < 0.0
+    return OvertakingGeometry(True, behind, in_cone, closing)
+
+
 def is_overtaking(own_position: ArrayLike, own_velocity: ArrayLike,
                   intruder_position: ArrayLike, intruder_velocity: ArrayLike) -> bool:
     """True when the own vehicle overtakes the intruder in the CAR 162(3) sense (NED, m, m/s).
 
-    Three conditions, all needed:
+    Three conditions, all needed (:func:`overtaking_geometry` gives them one by one):
 
     * **from the rear**: the own vehicle is behind the intruder's lateral axis
       (``(p_own - p_int) . x_int < 0``, ``x_int`` the intruder's horizontal direction of flight);
@@ -45,18 +84,4 @@ def is_overtaking(own_position: ArrayLike, own_velocity: ArrayLike,
       component satisfies ``|rel . y_int| < sin(70 deg) |rel|``;
     * **closing**: the range decreases, ``rel . (v_own - v_int) < 0`` with ``rel = p_own - p_int``.
     """
-    p_o, v_o = _vec3("own_position", own_position), _vec3("own_velocity", own_velocity)
-    p_i, v_i = _vec3("intruder_position", intruder_position), _vec3("intruder_velocity", intruder_velocity)
-    horizontal = math.hypot(float(v_i[0]), float(v_i[1]))
-    if horizontal < MIN_HEADING_SPEED_MPS:
-        return False
-    x_int = np.array([v_i[0] / horizontal, v_i[1] / horizontal, 0.0])
-    y_int = np.array([-x_int[1], x_int[0], 0.0])
-    rel = p_o - p_i
-    r = float(np.linalg.norm(rel))
-    if r == 0.0:
-        return False
-    behind = float(rel @ x_int) < 0.0
-    in_cone = abs(float(rel @ y_int)) < math.sin(OVERTAKING_HALF_ANGLE_RAD) * r
-    closing = float(rel @ (v_o - v_i)) < 0.0
-    return behind and in_cone and closing
+    return overtaking_geometry(own_position, own_velocity, intruder_position, intruder_velocity).overtaking

@@ -1,20 +1,35 @@
 """``avoidance_decision``: Algorithms 1-2 once, at first detection k_d.
 
-Subscribes ``/avoidance/features`` (``sensor_msgs/JointState`` from ``feature_ingest``) and
-``/vehicle/attitude`` (``sensor_msgs/Imu``). The first features message with ``effort[0] == 1``
-(rate filter ready), fresh on the node clock and with an attitude sample within
-``attitude_max_age_s`` of its stamp, defines k_d: the node runs
-:func:`~spiral_avoid.core.decision.decide` on its features and decision rates (``effort[2:4]``;
-``velocity`` if a message lacks them), ``overtaking`` from the parameter of that name,
-records ``psi_kd`` = heading (ZYX yaw of that attitude, rad) and publishes, latched
-(transient-local, depth 1, so late joiners get them):
+Subscribes ``/avoidance/features`` (``sensor_msgs/JointState`` from ``feature_ingest``),
+``/vehicle/attitude`` (``sensor_msgs/Imu``) and ``/vehicle/velocity`` (``geometry_msgs/TwistStamped``,
+NED). The first features message with ``effort[0] == 1`` (rate filter ready), fresh on the node
+clock and with an attitude sample within ``attitude_max_age_s`` of its stamp, defines k_d: the
+node runs :func:`~spiral_avoid.core.decision.decide` on its features and decision rates
+(``effort[2:4]``; ``velocity`` if a message lacks them), records ``psi_kd`` = heading (ZYX yaw of
+that attitude, rad) and publishes, latched (transient-local, depth 1, so late joiners get them):
 
 - ``/avoidance/reference`` (``sensor_msgs/JointState``): ``name`` ``["sigma_ref", "gamma_ref",
   "psi_kd"]``, ``position`` in rad, ``header.stamp`` = time of k_d (the features' stamp);
 - ``/avoidance/decision`` (``diagnostic_msgs/DiagnosticStatus``): level OK, name
   ``avoidance_decision``, ``message`` = the decision's one-line explanation, ``values``: branch,
   colatitude_branch, azimuth_branch, colatitude_rule, azimuth_rule, sigma_ref, gamma_ref, psi_kd
-  (rad, ``repr`` floats), k_d_s (s), overtaking.
+  (rad, ``repr`` floats), k_d_s (s), eta, overtaking (true/false, the value the decision used),
+  overtaking_source (``image`` or ``override``), overtaking_reason (the image cue's reason, one of
+  :data:`~spiral_avoid.core.image_cue.REASONS`, or ``override``), overtaking_detail (the cue in
+  words), overtaking_image and overtaking_image_reason (the image cue's value and reason, also when
+  overridden), image_expansion_rate_per_s,
+  image_expansion_std_per_s (1/s), image_nominal_range_m (m), image_intruder_heading_rad (rad),
+  image_intruder_speed_mps (m/s) (``nan`` when not computed).
+
+Overtaking (CAR 162(3)) at k_d: the image cue
+(:func:`~spiral_avoid.core.image_cue.image_overtaking_cue`) from the features, their
+``angular_size`` entry (apparent size and expansion rate; absent when the camera reports no sizes,
+and then the cue is false with reason ``no_size``), the heading and yaw rate of that attitude and
+the velocity sample nearest the stamp (within ``velocity_max_age_s``, else reason
+``no_velocity``), with ``nominal_intruder_size_m`` and ``overtaking_expansion_sigmas``. When the
+parameter ``overtaking_override`` is true, the parameter ``overtaking`` decides instead (the cue
+is still computed and reported). ``overtaking_cue`` is the in-process runs' choice: the graph has
+no ground truth, so ``truth`` there means the image cue too (said once at start-up).
 
 The decision is taken once per node lifetime; later features are counted and ignored.
 """
@@ -22,20 +37,25 @@ The decision is taken once per node lifetime; later features are counted and ign
 from __future__ import annotations
 
 import sys
+from collections import deque
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from geometry_msgs.msg import TwistStamped
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.decision import Decision, DecisionConfig, decide
-from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.errors import InvalidInputError, ParameterError
+from spiral_avoid.core.image_cue import ImageCue, ImageCueConfig, check_cue, image_overtaking_cue
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.rates import FeatureEstimate
+from spiral_avoid.core.size_rate import SizeEstimate
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.common import declare_node_params, run_node
+from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
 from spiral_avoid.nodes.conversions import (
+    Attitude,
     AttitudeBuffer,
     InputSpec,
     NodeHealth,
@@ -46,14 +66,44 @@ from spiral_avoid.nodes.conversions import (
     now_s,
     parse_attitude,
     parse_features,
+    parse_features_size,
+    parse_velocity_ned,
 )
 
 NODE_NAME = "avoidance_decision"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
 
 
-def decision_status(d: Decision, *, psi_kd: float, k_d_s: float, overtaking: bool) -> DiagnosticStatus:
-    """The DECISION message of a decision taken at ``k_d_s`` (s) with heading ``psi_kd`` (rad)."""
+VELOCITY_HISTORY = 64
+"""Velocity samples kept to find the one nearest the features' stamp (1.3 s of 50 Hz telemetry)."""
+
+
+def overtaking_values(overtaking: bool, source: str, cue: ImageCue | None) -> list[tuple[str, str]]:
+    """The DECISION key-values of the overtaking input: the value used, its source (``image``, ``override``,
+    in-process also ``truth``), the reason and, when computed, the image cue and its estimates."""
+    pairs = [("overtaking", str(overtaking).lower())]
+    if source:
+        reason = cue.reason if source == "image" and cue is not None else source
+        pairs += [("overtaking_source", source), ("overtaking_reason", reason)]
+    if cue is not None:
+        pairs += [
+            ("overtaking_detail", cue.detail),
+            ("overtaking_image", str(cue.overtaking).lower()),
+            ("overtaking_image_reason", cue.reason),
+            ("image_expansion_rate_per_s", repr(cue.expansion_rate_per_s)),
+            ("image_expansion_std_per_s", repr(cue.expansion_std_per_s)),
+            ("image_nominal_range_m", repr(cue.nominal_range_m)),
+            ("image_intruder_heading_rad", repr(cue.intruder_heading_rad)),
+            ("image_intruder_speed_mps", repr(cue.intruder_speed_mps)),
+        ]
+    return pairs
+
+
+def decision_status(
+    d: Decision, *, psi_kd: float, k_d_s: float, overtaking: bool, source: str = "", cue: ImageCue | None = None
+) -> DiagnosticStatus:
+    """The DECISION message of a decision taken at ``k_d_s`` (s) with heading ``psi_kd`` (rad); ``source``
+    and ``cue`` say where the ``overtaking`` input came from (see :func:`overtaking_values`)."""
     info = d.as_dict()
     st = DiagnosticStatus()
     st.level = DiagnosticStatus.OK
@@ -70,7 +120,7 @@ def decision_status(d: Decision, *, psi_kd: float, k_d_s: float, overtaking: boo
         ("psi_kd", repr(psi_kd)),
         ("k_d_s", repr(k_d_s)),
         ("eta", repr(d.eta)),
-        ("overtaking", str(overtaking).lower()),
+        *overtaking_values(overtaking, source, cue),
     ]
     st.values = [KeyValue(key=k, value=v) for k, v in pairs]
     return st
@@ -87,17 +137,29 @@ class AvoidanceDecisionNode(Node):
             self,
             LOCAL,
             {
-                "overtaking": False,
                 "attitude_max_age_s": 0.2,
+                "velocity_max_age_s": 0.2,
                 "features_max_age_s": 3.0 * image_period,
                 "diagnostics_period_s": 1.0,
             },
         )
         self.attitude_max_age_s = float(local["attitude_max_age_s"])
+        self.velocity_max_age_s = float(local["velocity_max_age_s"])
         self.features_max_age_s = float(local["features_max_age_s"])
         self.max_ahead_s = image_period
         self.cfg = DecisionConfig.from_params(self.params)
+        self.cue_cfg = ImageCueConfig.from_params(self.params)
+        try:
+            cue_choice = check_cue(str(self.params["overtaking_cue"]))
+        except ParameterError as exc:
+            raise NodeConfigError(f"{NODE_NAME}: parameter 'overtaking_cue': {exc}") from exc
+        if cue_choice == "truth":
+            logger(self).info("overtaking_cue 'truth' is the in-process simulator's ground truth; the graph has "
+                              "none and derives the overtaking cue from the image (overtaking_override: manual)")
         self.attitudes = AttitudeBuffer()
+        self.velocities: deque[tuple[float, tuple[float, float, float]]] = deque(maxlen=VELOCITY_HISTORY)
+        self.image_cue: ImageCue | None = None
+        self.overtaking_source = ""
         self.decision: Decision | None = None
         self.psi_kd: float | None = None
         self.k_d_s: float | None = None
@@ -105,6 +167,7 @@ class AvoidanceDecisionNode(Node):
             self,
             {
                 "attitude": InputSpec(self.attitude_max_age_s, required=True),
+                "velocity": InputSpec(self.velocity_max_age_s, required=False),
                 "features": InputSpec(self.features_max_age_s, required=False),
             },
             period_s=float(local["diagnostics_period_s"]),
@@ -115,6 +178,9 @@ class AvoidanceDecisionNode(Node):
             DiagnosticStatus, topics.DECISION.name, topics.qos_for(topics.DECISION)
         )
         self.create_subscription(Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE))
+        self.create_subscription(
+            TwistStamped, topics.VELOCITY.name, self.on_velocity, topics.qos_for(topics.VELOCITY)
+        )
         self.create_subscription(JointState, topics.FEATURES.name, self.on_features, topics.qos_for(topics.FEATURES))
 
     def on_attitude(self, msg: Imu) -> None:
@@ -123,6 +189,20 @@ class AvoidanceDecisionNode(Node):
         if a is not None:
             self.attitudes.add(a)
             self.health.count("attitudes_received")
+
+    def on_velocity(self, msg: TwistStamped) -> None:
+        """Store a checked velocity sample (NED, m/s)."""
+        v = self.health.accept("velocity", parse_velocity_ned, msg, lambda s: s[0])
+        if v is not None:
+            self.velocities.append(v)
+            self.health.count("velocities_received")
+
+    def velocity_near(self, t: float) -> tuple[float, float, float] | None:
+        """The velocity sample nearest ``t`` (s) if within ``velocity_max_age_s``, else None."""
+        if not self.velocities:
+            return None
+        stamp, v = min(self.velocities, key=lambda s: abs(s[0] - t))
+        return v if abs(stamp - t) <= self.velocity_max_age_s else None
 
     def on_features(self, msg: JointState) -> None:
         """Take the decision at the first usable, ready features."""
@@ -153,10 +233,31 @@ class AvoidanceDecisionNode(Node):
         except InvalidInputError as exc:
             self.health.drop("decision_waiting_for_attitude", f"cannot decide at t={f.t:.3f} s: {exc}")
             return
-        self._decide(f, wrap(att.yaw))
+        self._decide(f, att, self._size_of(msg))
 
-    def _decide(self, f: FeatureEstimate, psi_kd: float) -> None:
-        overtaking = bool(self.get_parameter("overtaking").value)
+    def _size_of(self, msg: JointState) -> SizeEstimate | None:
+        """The features' size entry; a malformed one is rejected and counts as absent."""
+        try:
+            return parse_features_size(msg)
+        except InvalidInputError as exc:
+            self.health.reject("features_size", str(exc))
+            return None
+
+    def _overtaking(self, f: FeatureEstimate, att: Attitude, size: SizeEstimate | None) -> bool:
+        """The overtaking input at k_d: the image cue, or the manual value when overridden."""
+        cue = image_overtaking_cue(
+            f, size, psi=wrap(att.yaw), omega=att.yaw_rate, own_velocity_ned=self.velocity_near(f.t), cfg=self.cue_cfg
+        )
+        self.image_cue = cue
+        if bool(self.get_parameter("overtaking_override").value):
+            self.overtaking_source = "override"
+            return bool(self.get_parameter("overtaking").value)
+        self.overtaking_source = "image"
+        return cue.overtaking
+
+    def _decide(self, f: FeatureEstimate, att: Attitude, size: SizeEstimate | None) -> None:
+        psi_kd = wrap(att.yaw)
+        overtaking = self._overtaking(f, att, size)
         try:
             d = decide(
                 f.sigma, f.gamma, f.decision_sigma_dot, f.decision_gamma_dot, overtaking=overtaking, cfg=self.cfg
@@ -167,9 +268,14 @@ class AvoidanceDecisionNode(Node):
             return
         self.decision, self.psi_kd, self.k_d_s = d, psi_kd, f.t
         self.ref_pub.publish(ref)
-        self.decision_pub.publish(decision_status(d, psi_kd=psi_kd, k_d_s=f.t, overtaking=overtaking))
-        self.health.info(decided="true", k_d_s=f"{f.t:.3f}", branch=d.branch)
-        logger(self).info(f"decision at k_d (t={f.t:.3f} s, psi_kd={psi_kd:.3f} rad): {d.explanation}")
+        self.decision_pub.publish(decision_status(
+            d, psi_kd=psi_kd, k_d_s=f.t, overtaking=overtaking, source=self.overtaking_source, cue=self.image_cue
+        ))
+        self.health.info(decided="true", k_d_s=f"{f.t:.3f}", branch=d.branch, overtaking=str(overtaking).lower(),
+                         overtaking_source=self.overtaking_source)
+        why = self.image_cue.detail if self.image_cue is not None else ""
+        logger(self).info(f"decision at k_d (t={f.t:.3f} s, psi_kd={psi_kd:.3f} rad): {d.explanation}; "
+                          f"overtaking {str(overtaking).lower()} ({self.overtaking_source}: {why})")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -34,6 +34,7 @@ from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
 from spiral_avoid.core.params import ParamSpec, ParamValue, validate_value
 from spiral_avoid.core.rates import FeatureEstimate
+from spiral_avoid.core.size_rate import MIN_ANGULAR_SIZE_RAD, SizeEstimate
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, descriptor, stamp_to_s
 from spiral_avoid.nodes.loop_timing import LoopTiming
@@ -114,6 +115,13 @@ def parse_velocity(msg: TwistStamped) -> tuple[float, float]:
     if not all(math.isfinite(c) for c in values):
         raise InvalidInputError(f"velocity has a non-finite component: {values!r}")
     return stamp_to_s(msg.header.stamp), values[2]
+
+
+def parse_velocity_ned(msg: TwistStamped) -> tuple[float, tuple[float, float, float]]:
+    """VELOCITY (TwistStamped, NED) -> ``(stamp s, (v_n, v_e, v_d) m/s)``; raises on NaN/inf."""
+    t, _ = parse_velocity(msg)
+    v = msg.twist.linear
+    return t, (float(v.x), float(v.y), float(v.z))
 
 
 def parse_attitude(msg: Imu) -> Attitude:
@@ -205,18 +213,32 @@ def features_msg(
     frames: int,
     decision_rates: tuple[float, float] | None = None,
     rate_std: float | None = None,
+    size: SizeEstimate | None = None,
 ) -> JointState:
     """FEATURES: position [sigma, gamma], velocity [sigma_dot, gamma_dot], effort [ready 1/0, frames,
-    decision_sigma_dot, decision_gamma_dot, rate_std] (the last three only when ``decision_rates`` is given)."""
+    decision_sigma_dot, decision_gamma_dot, rate_std] (the last three only when ``decision_rates`` is given).
+
+    With ``size`` (and ``decision_rates``): a third entry ``angular_size`` with position theta (rad) and
+    velocity the expansion rate ``d ln(theta)/dt`` (1/s), and effort[5:8] = [size ready 1/0, size frames,
+    expansion-rate std 1/s]."""
     effort: tuple[float, ...] = (1.0 if ready else 0.0, float(frames))
+    names: tuple[str, ...] = topics.FEATURE_NAMES
+    position: tuple[float, ...] = (sigma, gamma)
+    velocity: tuple[float, ...] = (sigma_dot, gamma_dot)
     if decision_rates is not None:
         std = rate_std if rate_std is not None and math.isfinite(rate_std) else -1.0
         effort += (float(decision_rates[0]), float(decision_rates[1]), std)
-    return joint_state(t, topics.FEATURE_NAMES, (sigma, gamma), velocity=(sigma_dot, gamma_dot), effort=effort)
+        if size is not None:
+            names += (topics.SIZE_NAME,)
+            position += (size.angular_size_rad,)
+            velocity += (size.expansion_rate_per_s,)
+            effort += (1.0 if size.ready else 0.0, float(size.frames), size.expansion_std_per_s)
+    return joint_state(t, names, position, velocity=velocity, effort=effort)
 
 
-def features_msg_from_estimate(est: FeatureEstimate) -> JointState:
-    """FEATURES of a :class:`~spiral_avoid.core.rates.FeatureEstimate` (stamped ``est.t``), decision rates included."""
+def features_msg_from_estimate(est: FeatureEstimate, size: SizeEstimate | None = None) -> JointState:
+    """FEATURES of a :class:`~spiral_avoid.core.rates.FeatureEstimate` (stamped ``est.t``), decision rates
+    included, and of the apparent-size estimate at the same instant when given."""
     return features_msg(
         est.t,
         est.sigma,
@@ -227,6 +249,7 @@ def features_msg_from_estimate(est: FeatureEstimate) -> JointState:
         frames=est.frames,
         decision_rates=(est.decision_sigma_dot, est.decision_gamma_dot),
         rate_std=est.rate_std,
+        size=size,
     )
 
 
@@ -238,8 +261,8 @@ def parse_features(msg: JointState) -> FeatureEstimate:
     Raises :class:`InvalidInputError` when malformed or non-finite.
     """
     _check_names(msg, topics.FEATURE_NAMES, "features")
-    if len(msg.velocity) != 2 or len(msg.effort) < 1:
-        raise InvalidInputError("features: need 2 velocities and effort[0] (ready flag)")
+    if len(msg.velocity) != len(msg.name) or len(msg.effort) < 1:
+        raise InvalidInputError("features: need one velocity per name and effort[0] (ready flag)")
     sigma, gamma = _finite(msg.position[:2], "features position")
     sigma_dot, gamma_dot = _finite(msg.velocity[:2], "features velocity")
     effort = _finite(msg.effort, "features effort")
@@ -260,6 +283,38 @@ def parse_features(msg: JointState) -> FeatureEstimate:
         d_gamma_dot,
         rate_std,
     )
+
+
+def parse_features_size(msg: JointState) -> SizeEstimate | None:
+    """The ``angular_size`` entry of a FEATURES message as a :class:`~spiral_avoid.core.size_rate.SizeEstimate`
+    (stamp s, theta rad, expansion rate and its std 1/s, readiness, frames), or None when the message has
+    none (a camera without sizes). Raises :class:`InvalidInputError` when the entry is malformed."""
+    names = list(msg.name)
+    if topics.SIZE_NAME not in names:
+        return None
+    i = names.index(topics.SIZE_NAME)
+    if i >= len(msg.position) or i >= len(msg.velocity) or len(msg.effort) < 8:
+        raise InvalidInputError("features: the angular_size entry needs a position, a velocity and effort[5:8]")
+    theta, rate = _finite((msg.position[i], msg.velocity[i]), "features angular_size")
+    ready, frames, std = _finite(msg.effort[5:8], "features size effort")
+    if not MIN_ANGULAR_SIZE_RAD <= theta <= math.pi or std < 0.0:
+        raise InvalidInputError(f"features: angular size {theta!r} rad or its rate std {std!r} out of range")
+    return SizeEstimate(stamp_to_s(msg.header.stamp), theta, rate, std, int(frames), ready >= 0.5)
+
+
+def angular_size_msg(t: float, theta: float, *, frame_id: str = "camera") -> JointState:
+    """CAMERA_ANGULAR_SIZE: ``name ["angular_size"]``, ``position [theta]`` (rad), stamp ``t`` (s) = its bearing's."""
+    return joint_state(t, (topics.SIZE_NAME,), (theta,), frame_id=frame_id)
+
+
+def parse_angular_size(msg: JointState) -> tuple[float, float]:
+    """CAMERA_ANGULAR_SIZE -> ``(stamp s, theta rad)``; raises :class:`InvalidInputError` unless the one entry
+    is named ``angular_size`` and ``theta`` is finite and in ``[1e-6, pi]``."""
+    _check_names(msg, (topics.SIZE_NAME,), "angular size")
+    (theta,) = _finite(msg.position[:1], "angular size")
+    if not MIN_ANGULAR_SIZE_RAD <= theta <= math.pi:
+        raise InvalidInputError(f"angular size must lie in [1e-6, pi] rad, got {theta!r}")
+    return stamp_to_s(msg.header.stamp), theta
 
 
 @dataclass(frozen=True)

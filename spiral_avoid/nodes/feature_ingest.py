@@ -8,21 +8,36 @@ within ``attitude_max_age_s``), expressed in the body frame through the camera m
 with roll and pitch (eq. 19, :func:`~spiral_avoid.core.geometry.derotate_bearing`) and fused by the
 feature-rate filter at the bearing's stamp (:class:`~spiral_avoid.core.rates.FeatureRateFilter`).
 
+Subscribes ``/camera/angular_size`` (``sensor_msgs/JointState``, ``name ["angular_size"]``,
+``position [theta]`` rad, stamped with its bearing's stamp) too, when the camera reports sizes: a
+size is paired with the bearing of the same stamp (the sizes queued are taken first, as the
+attitudes are) and fused by the expansion-rate filter
+(:class:`~spiral_avoid.core.size_rate.SizeRateFilter`); a size that arrives after its bearing was
+published is fused then (``sizes_late``) and shows in the next frame's features.
+
 Publishes ``/avoidance/features`` (``sensor_msgs/JointState``), stamped with the bearing's stamp:
 
-- ``name``: ``["sigma", "gamma"]``
-- ``position``: ``[sigma, gamma]``, rad (colatitude from +z down in [0, pi], azimuth in [-pi, pi))
-- ``velocity``: ``[sigma_dot, gamma_dot]``, rad/s, from the responsive rate filter (the controller's)
-- ``effort`` (not per joint: a documented auxiliary vector of 5 values):
-  ``[ready, frames, decision_sigma_dot, decision_gamma_dot, rate_std]``. ``ready`` is 1.0 once the
-  filter may be used for the decision (at least ``min_frames_for_rate`` frames since its last
-  (re)start and the slow filter's rate std at most ``ready_rate_std_radps``), else 0.0; ``frames``
-  is that frame count; ``decision_*_dot`` (rad/s) are the slow filter's rates, the ones
-  Algorithms 1-2 use; ``rate_std`` (rad/s) is its rate standard deviation.
+- ``name``: ``["sigma", "gamma"]``, plus ``"angular_size"`` while sizes arrive (the last one fused
+  within ``max_frame_gap_s``); consumers that read sigma and gamma read the first two entries
+- ``position``: ``[sigma, gamma]``, rad (colatitude from +z down in [0, pi], azimuth in [-pi, pi)),
+  then theta (rad), the filtered apparent size
+- ``velocity``: ``[sigma_dot, gamma_dot]``, rad/s, from the responsive rate filter (the controller's),
+  then the expansion rate ``d ln(theta)/dt`` (1/s, positive while the range closes)
+- ``effort`` (not per joint: a documented auxiliary vector of 5 values, 8 with the size entry):
+  ``[ready, frames, decision_sigma_dot, decision_gamma_dot, rate_std(, size_ready, size_frames,
+  expansion_std)]``. ``ready`` is 1.0 once the filter may be used for the decision (at least
+  ``min_frames_for_rate`` frames since its last (re)start and the slow filter's rate std at most
+  ``ready_rate_std_radps``), else 0.0; ``frames`` is that frame count; ``decision_*_dot`` (rad/s)
+  are the slow filter's rates, the ones Algorithms 1-2 use; ``rate_std`` (rad/s) is its rate
+  standard deviation; ``size_ready`` (1/0) and ``size_frames`` are the size filter's, and
+  ``expansion_std`` (1/s) the standard deviation of the expansion rate.
 
 Rejected (nothing published, a ``rejected_*`` counter and a throttled log line): non-finite or
 zero-length bearings, bearings with no attitude near their stamp, bearings older than
 ``bearing_max_age_s`` or from the future (node clock), frames out of time order, bad attitudes.
+Sizes that are not finite, not in ``[1e-6, pi]`` rad, stale or from the future (same limits as the
+bearings) or out of time order are rejected alone (``rejected_bad_size``, ``rejected_stale_size``):
+the bearing is still published, without a new size.
 ``/diagnostics`` carries the counters and the input ages.
 """
 
@@ -42,6 +57,7 @@ from spiral_avoid.core.geometry import Mat3, derotate_bearing, rot_pitch, rot_ro
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.rates import FeatureRateFilter, RateFilterConfig
+from spiral_avoid.core.size_rate import SizeEstimate, SizeFilterConfig, SizeRateFilter
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import declare_node_params, run_node, stamp_to_s
 from spiral_avoid.nodes.conversions import (
@@ -52,9 +68,10 @@ from spiral_avoid.nodes.conversions import (
     declare_local_params,
     features_msg_from_estimate,
     now_s,
+    parse_angular_size,
     parse_attitude,
 )
-from spiral_avoid.nodes.input_history import take_pending
+from spiral_avoid.nodes.input_history import SNAP_S, StampedHistory, take_pending
 
 NODE_NAME = "feature_ingest"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
@@ -89,18 +106,27 @@ class FeatureIngestNode(Node):
         rpy = [float(v) for v in local["camera_mount_rpy_rad"]]
         self.mount: Mat3 | None = mount_matrix(*rpy) if any(rpy) else None
         self.filter = FeatureRateFilter(RateFilterConfig.from_params(self.params))
+        self.size_filter = SizeRateFilter(SizeFilterConfig.from_params(self.params))
+        self.sizes: StampedHistory[tuple[float, float]] = StampedHistory()
+        """(stamp s, theta rad) of the sizes not fused yet, looked up by their bearing's stamp."""
+        self._last_size_t: float | None = None
+        self._last_bearing_t: float | None = None
         self.attitudes = AttitudeBuffer()
         self.health = NodeHealth(
             self,
             {
                 "attitude": InputSpec(self.attitude_max_age_s, required=True),
                 "bearing": InputSpec(self.bearing_max_age_s, required=False),
+                "size": InputSpec(self.bearing_max_age_s, required=False),
             },
             period_s=float(local["diagnostics_period_s"]),
         )
         self.pub = self.create_publisher(JointState, topics.FEATURES.name, topics.qos_for(topics.FEATURES))
         self.attitude_sub = self.create_subscription(
             Imu, topics.ATTITUDE.name, self.on_attitude, topics.qos_for(topics.ATTITUDE)
+        )
+        self.size_sub = self.create_subscription(
+            JointState, topics.CAMERA_ANGULAR_SIZE.name, self.on_size, topics.qos_for(topics.CAMERA_ANGULAR_SIZE)
         )
         self.create_subscription(
             Vector3Stamped, topics.CAMERA_BEARING.name, self.on_bearing, topics.qos_for(topics.CAMERA_BEARING)
@@ -112,6 +138,53 @@ class FeatureIngestNode(Node):
         if a is not None:
             self.attitudes.add(a)
             self.health.count("attitudes_received")
+
+    def on_size(self, msg: JointState) -> None:
+        """Keep a checked size for its bearing; fuse it at once if that bearing was already published."""
+        try:
+            self._take_size(msg)
+        except Exception as exc:  # never let one bad message take the node down
+            self.health.reject("internal_error", f"{type(exc).__name__}: {exc}")
+
+    def _take_size(self, msg: JointState) -> None:
+        try:
+            t, theta = parse_angular_size(msg)
+        except InvalidInputError as exc:
+            self.health.reject("bad_size", str(exc))
+            return
+        now = now_s(self)
+        if not age_ok(now, t, self.bearing_max_age_s, max_ahead_s=self.max_ahead_s):
+            self.health.reject("stale_size", f"size stamp {t:.3f} s vs node time {now:.3f} s")
+            return
+        self.health.seen("size", t)
+        self.health.count("sizes_received")
+        if self._last_bearing_t is not None and abs(t - self._last_bearing_t) <= SNAP_S:
+            if self._fuse_size(t, theta):  # its bearing went out without it: the next frame carries it
+                self.health.count("sizes_late")
+            return
+        self.sizes.add(t, (t, theta))
+
+    def _fuse_size(self, t: float, theta: float) -> bool:
+        """Fuse the size of the frame at ``t`` (once); False when rejected or fused already."""
+        if self._last_size_t is not None and abs(t - self._last_size_t) <= SNAP_S:
+            return False
+        try:
+            self.size_filter.update(t, theta)
+        except InvalidInputError as exc:
+            self.health.reject("bad_size", f"size at t={t:.3f} s: {exc}")
+            return False
+        self._last_size_t = t
+        return True
+
+    def _size_for(self, t: float) -> SizeEstimate | None:
+        """Fuse the size stamped ``t`` if one is held; the size estimate at ``t`` while sizes arrive, else None."""
+        held = self.sizes.at(t)
+        if held is not None and abs(held[0] - t) <= SNAP_S:
+            self._fuse_size(t, held[1])
+        last = self._last_size_t
+        if last is None or t - last > self.size_filter.cfg.max_gap_s:
+            return None
+        return self.size_filter.estimate(t)
 
     def on_bearing(self, msg: Vector3Stamped) -> None:
         """De-rotate one bearing, update the rate filter, publish the features."""
@@ -130,7 +203,7 @@ class FeatureIngestNode(Node):
         if not age_ok(now, t, self.bearing_max_age_s, max_ahead_s=self.max_ahead_s):
             self.health.reject("stale_bearing", f"bearing stamp {t:.3f} s vs node time {now:.3f} s")
             return
-        take_pending((self.attitude_sub,))  # the attitude of this instant may be queued behind the bearing
+        take_pending((self.attitude_sub, self.size_sub))  # this instant's attitude and size may be queued behind it
         try:
             att = self.attitudes.nearest(t, self.attitude_max_age_s)
         except InvalidInputError as exc:
@@ -142,7 +215,8 @@ class FeatureIngestNode(Node):
         except InvalidInputError as exc:
             self.health.reject("bad_bearing", f"bearing at t={t:.3f} s: {exc}")
             return
-        out = features_msg_from_estimate(est)
+        self._last_bearing_t = t
+        out = features_msg_from_estimate(est, self._size_for(t))
         self.pub.publish(out)
         self.health.count("features_published")
         self.health.seen("bearing", t)

@@ -3,8 +3,9 @@
 The plant (:class:`~spiral_avoid.sim.plant.QuadrotorPlant`), the camera
 (:class:`~spiral_avoid.sim.camera.SphericalCamera`) and the encounter
 (:mod:`spiral_avoid.sim.encounters`) are the ones the in-process campaign flies, seeded the same
-way (:func:`~spiral_avoid.sim.encounters.plant_rng`, :func:`~spiral_avoid.sim.encounters.camera_rng`),
-so one encounter seed gives the same disturbances and camera noise in the graph and in-process.
+way (:func:`~spiral_avoid.sim.encounters.plant_rng`, :func:`~spiral_avoid.sim.encounters.camera_rng`,
+:func:`~spiral_avoid.sim.encounters.size_rng`), so one encounter seed gives the same disturbances,
+camera noise and apparent sizes in the graph and in-process.
 
 Sim time
     A wall-clock loop (its own thread; the node never paces itself on sim time) advances the plant
@@ -51,7 +52,9 @@ Start-up sequencing (phases, reported on ``/diagnostics`` as ``phase``)
 Published
     ``/clock`` (``rosgraph_msgs/Clock``) every step; ``/camera/bearing`` (``geometry_msgs/Vector3Stamped``,
     frame ``camera``, unit bearing with the camera's noise, stamp = sim time of the frame) every
-    ``image_period_s``; ``/sim/own/pose`` and ``/sim/intruder/pose`` (``geometry_msgs/PoseStamped``,
+    ``image_period_s``, each just after the frame's ``/camera/angular_size`` (``sensor_msgs/JointState``,
+    ``name ["angular_size"]``, ``position [theta]`` rad: the intruder's noisy apparent size, same stamp
+    and frame; counted as ``sizes``); ``/sim/own/pose`` and ``/sim/intruder/pose`` (``geometry_msgs/PoseStamped``,
     frame ``ned``) and ``/sim/range`` (``std_msgs/Float64``, m) every step while running;
     ``/sim/encounter`` (``std_msgs/String``, latched): the exact encounter record
     (:meth:`~spiral_avoid.sim.encounters.Encounter.to_json`); ``/diagnostics``: phase, sim and
@@ -78,6 +81,7 @@ from geometry_msgs.msg import PoseStamped, Vector3Stamped
 from numpy.typing import NDArray
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
 from spiral_avoid.core.errors import InvalidInputError
@@ -90,6 +94,7 @@ from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
 from spiral_avoid.nodes.conversions import (
     NodeHealth,
+    angular_size_msg,
     declare_local_params,
     logger,
     quaternion_from_euler,
@@ -105,6 +110,7 @@ from spiral_avoid.sim.encounters import (
     camera_rng,
     generate_encounter,
     plant_rng,
+    size_rng,
 )
 from spiral_avoid.sim.plant import PlantConfig, QuadrotorPlant
 
@@ -266,7 +272,7 @@ class QuadrotorSimNode(Node):
             speed_mps=enc.own_speed_mps,
         )
         self.vehicle = SimVehicle(plant, hold)
-        self.camera = SphericalCamera(CameraConfig.from_params(self.params), camera_rng(enc))
+        self.camera = SphericalCamera(CameraConfig.from_params(self.params), camera_rng(enc), size_rng(enc))
         self._intruder_p0: NDArray[np.float64] = np.asarray(enc.intruder_position_ned, dtype=float)
         self._intruder_v: NDArray[np.float64] = np.asarray(enc.intruder_velocity_ned, dtype=float)
 
@@ -295,6 +301,8 @@ class QuadrotorSimNode(Node):
         self.k_enc = 0  # encounter steps since the encounter start
         self.encounter_start_s: float | None = None
         self.frames = 0
+        self.sizes = 0
+        """Apparent sizes published on /camera/angular_size (one per frame)."""
         self.instants = 0
         """Instants published on /sim/own/pose, /sim/intruder/pose and /sim/range (one message each)."""
         self.overruns = 0
@@ -312,6 +320,9 @@ class QuadrotorSimNode(Node):
         self.clock_pub = self.create_publisher(Clock, topics.CLOCK.name, topics.qos_for(topics.CLOCK))
         self.bearing_pub = self.create_publisher(
             Vector3Stamped, topics.CAMERA_BEARING.name, topics.qos_for(topics.CAMERA_BEARING)
+        )
+        self.size_pub = self.create_publisher(
+            JointState, topics.CAMERA_ANGULAR_SIZE.name, topics.qos_for(topics.CAMERA_ANGULAR_SIZE)
         )
         self.own_pub = self.create_publisher(PoseStamped, topics.TRUTH_OWN.name, topics.qos_for(topics.TRUTH_OWN))
         self.intruder_pub = self.create_publisher(
@@ -568,6 +579,9 @@ class QuadrotorSimNode(Node):
         final = bool(self.steps) and self.k_enc >= self.steps
         if self.k_enc % self.camera.decimation == 0 and not final:
             b = self.camera.observe(s, intr)
+            # the size first: feature_ingest pairs it with the bearing of the same stamp when that arrives
+            self.size_pub.publish(angular_size_msg(self.sim_time_s, self.camera.observe_size(s, intr)))
+            self.sizes += 1
             bm = Vector3Stamped()
             bm.header.stamp = stamp
             bm.header.frame_id = "camera"
@@ -610,6 +624,7 @@ class QuadrotorSimNode(Node):
             armed=str(ap.armed).lower(),
             failsafe=str(ap.failsafe).lower(),
             frames=str(self.frames),
+            sizes=str(self.sizes),
             instants=str(self.instants),
             steps_offboard=str(self.vehicle.offboard_steps),
             steps_own_controller=str(self.vehicle.own_steps),

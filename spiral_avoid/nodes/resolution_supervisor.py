@@ -33,6 +33,10 @@ period), or the next tick comes first, the step runs with the newest output stam
 The VPC's Q (for L = max Q), thrust bounds and yaw-rate command bound are declared here too, with
 the ``vpc_controller`` defaults, so one parameter file configures both; VPC commands are clamped to
 those bounds (counted as ``clamped_vpc_commands``) before they become the active setpoint.
+
+Guarded mode (``guard_*`` keys, beyond the paper, :mod:`spiral_avoid.core.guard`) runs in-process
+only for now (campaign, demo, replay): the node declares its keys like every other of the section
+but refuses ``guard_enabled: true`` at start-up (one line, exit status 2) instead of ignoring it.
 """
 
 from __future__ import annotations
@@ -97,6 +101,11 @@ class ResolutionSupervisorNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         self.params = declare_node_params(self, NODE_NAME)
+        if bool(self.params["guard_enabled"]):
+            raise NodeConfigError(
+                f"{NODE_NAME}: 'guard_enabled' true is not supported by the node graph yet (guarded mode runs "
+                "in-process only: campaign, demo, replay); set it false"
+            )
         self.period_s = float(self.params["control_period_s"])
         vpc_defaults = load_params()["vpc_controller"]
         local = declare_local_params(

@@ -30,15 +30,18 @@ class Topic:
 
 CAMERA_BEARING = Topic("/camera/bearing", "geometry_msgs/msg/Vector3Stamped", "camera (FRD)", "unit vector",
                        0.1, "quadrotor_sim", ("feature_ingest",))
+CAMERA_ANGULAR_SIZE = Topic("/camera/angular_size", "sensor_msgs/msg/JointState", "camera (FRD)",
+                            "position [theta] rad, name ['angular_size'], stamp = its bearing's", 0.1,
+                            "quadrotor_sim", ("feature_ingest",))
 ATTITUDE = Topic("/vehicle/attitude", "sensor_msgs/msg/Imu", "base_link FRD w.r.t. NED", "quaternion, rad/s",
                  0.02, "mavlink_bridge",
                  ("feature_ingest", "avoidance_decision", "vpc_controller", "resolution_supervisor"))
 VELOCITY = Topic("/vehicle/velocity", "geometry_msgs/msg/TwistStamped", "NED", "m/s",
-                 0.02, "mavlink_bridge", ("vpc_controller", "resolution_supervisor"))
+                 0.02, "mavlink_bridge", ("avoidance_decision", "vpc_controller", "resolution_supervisor"))
 POSE = Topic("/vehicle/pose", "geometry_msgs/msg/PoseStamped", "NED", "m, quaternion",
              0.02, "mavlink_bridge", ())
 FEATURES = Topic("/avoidance/features", "sensor_msgs/msg/JointState", "level, yaw-aligned FRD",
-                 "position [sigma, gamma] rad, velocity rad/s", 0.1, "feature_ingest",
+                 "position [sigma, gamma(, angular_size)] rad, velocity rad/s (expansion 1/s)", 0.1, "feature_ingest",
                  ("avoidance_decision", "vpc_controller"))
 REFERENCE = Topic("/avoidance/reference", "sensor_msgs/msg/JointState", "level, yaw-aligned FRD",
                   "position [sigma*, gamma*, psi_kd] rad", 0.0, "avoidance_decision",
@@ -64,13 +67,15 @@ CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", "-", "s", 0.0, "quadrotor_sim
 DIAGNOSTICS = Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "-", "-", 1.0, "all", ())
 
 ALL_TOPICS = (
-    CAMERA_BEARING, ATTITUDE, VELOCITY, POSE, FEATURES, REFERENCE, DECISION, VPC_OUTPUT, VPC_SOLVE_TIME,
-    MODE, J_PSI, SETPOINT, TRUTH_OWN, TRUTH_INTRUDER, TRUTH_RANGE, ENCOUNTER, CLOCK, DIAGNOSTICS,
+    CAMERA_BEARING, CAMERA_ANGULAR_SIZE, ATTITUDE, VELOCITY, POSE, FEATURES, REFERENCE, DECISION, VPC_OUTPUT,
+    VPC_SOLVE_TIME, MODE, J_PSI, SETPOINT, TRUTH_OWN, TRUTH_INTRUDER, TRUTH_RANGE, ENCOUNTER, CLOCK, DIAGNOSTICS,
 )
 
 VPC_OUTPUT_FIXED = ("thrust", "yaw_rate", "j_s")
 SETPOINT_NAMES = ("thrust", "yaw_rate")
 FEATURE_NAMES = ("sigma", "gamma")
+SIZE_NAME = "angular_size"
+"""Name of the apparent-size entry: the only one of CAMERA_ANGULAR_SIZE, the optional third of FEATURES."""
 REFERENCE_NAMES = ("sigma_ref", "gamma_ref", "psi_kd")
 
 
