@@ -28,6 +28,16 @@ avoidance_decision:
     rate_bound_radps: 0.04         # vs_sdot; eta = vs_s * vs_sdot
     sigma_offset_rad: 0.610865238  # sigma_o* = 35 deg (Algorithm 1)
     head_on_half_angle_rad: 0.174532925  # open: |gamma| below 10 deg in D counts as head-on, CAR 162(2)
+    # Overtaking (CAR 162(3)): the paper assumes "a qualitative measure of the rate of change of object size".
+    overtaking_cue: truth          # in-process runs (campaign, demo): truth = the sim's ground truth at k_d, image = the
+                                   # cue from the image (spiral_avoid.core.image_cue); the node graph has no ground truth
+                                   # and always uses the image cue (offline replay: --overtaking auto)
+    overtaking_override: false     # true: decide with the manual value below instead of any cue (launcher/replay --overtaking)
+    overtaking: false              # the manual overtaking value, used only when overtaking_override is true; read at k_d
+    nominal_intruder_size_m: 0.5   # open: the image cue's only prior (= the sim's intruder_size_m). It scales the range that
+                                   # turns the image rates into the intruder's direction of flight; the closing part
+                                   # (expansion rate > 0) is scale-free, and nothing else (control: r*) uses it
+    overtaking_expansion_sigmas: 2.0  # open: closing needs d ln(size)/dt above 2 std of its estimate (SizeEstimate.growing)
 
 vpc_controller:
   ros__parameters:
@@ -53,6 +63,22 @@ resolution_supervisor:
     vertical_rate_gain_per_s: 2.0  # open: regular control F = m (g + kp z_dot + ki int z_dot), clamped to [6, 7] N
     vertical_rate_integral_gain_per_s2: 1.0  # open: ki; with kp = 2 the altitude loop is critically damped at 1 1/s
     heading_gain_per_s: 1.0        # open: regular control Omega = -k (psi - psi_hold), clamped to 10 deg/s
+    # Guarded mode (spiral_avoid.core.guard), open: beyond the paper. In-process only (campaign, demo, replay): the
+    # resolution_supervisor node refuses guard_enabled: true. false = the paper's (34)-(36), bit for bit.
+    guard_enabled: false           # open: beyond the paper. hold the stop on a collision course, re-decide when one persists
+    guard_miss_sizes: 2.0          # open: beyond the paper. collision course: predicted miss <= 2 intruder sizes (range-free:
+                                   # sin(atan(LOS rate / expansion rate)) / apparent size); 2 x 0.5 m = 4 collision radii
+    guard_expansion_sigmas: 3.0    # open: beyond the paper. growing size: d ln(size)/dt > 3 x its std (2 gave false courses
+                                   # from slow, close intruders; SizeEstimate.growing uses 2)
+    guard_confirm_sigmas: 1.0      # open: beyond the paper. confirmed only if the miss with LOS rate + 1 std, expansion - 1 std is too
+    guard_window_s: 3.0            # open: beyond the paper. world-frame LOS rates fitted over this window (slope std 0.008 rad/s)
+    guard_confirm_s: 0.3           # open: beyond the paper. a collision course must hold this long (3 frames) to re-decide
+    guard_settle_s: 3.0            # open: beyond the paper. a decision's spiral has this long before a persisting course re-decides
+    guard_max_redecisions: 2       # open: beyond the paper. re-decisions per encounter at most
+    guard_avoiding_action: redecide  # open: beyond the paper. a confirmed course while avoiding: redecide | regular | none
+    guard_hold_vertical_speed_mps: 0.2  # open: beyond the paper. hold a stop only while |z_dot| <= 0.2 m/s (else the course is
+                                   # partly the spiral's own climb or descent, which regular control stops)
+    guard_receding_stop_s: 1.0     # open: beyond the paper. stop avoiding once the apparent size has shrunk with confidence this long
 
 # In-process / SITL-style simulator: the plant of section V.A, the camera and the encounter generator
 # (spiral_avoid.sim). The common /** keys (T_s, T_i, v, mass, g, yaw-rate lag) apply here too.

@@ -137,3 +137,36 @@ def test_cli_quick_writes_every_output(tmp_path: Path) -> None:
 def test_cli_rejects_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert campaign_main(["--encounters", "0", "--out", str(tmp_path), "--no-progress"]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def overtaken_ahead(seed: int = 0) -> Encounter:
+    """Own vehicle at 0.5 m/s catching up an intruder 3 m ahead that flies the same way at 0.1 m/s."""
+    return Encounter(
+        kind="random", seed=seed, t_cpa_s=7.0, r0_m=3.0, miss_distance_m=0.05, duration_s=2.0,
+        own_position_ned=OWN, own_heading_rad=0.0, own_speed_mps=0.5,
+        intruder_position_ned=(3.0, 0.05, -10.1), intruder_velocity_ned=(0.1, 0.0, 0.0),
+    )
+
+
+def test_results_carry_both_overtaking_cues_and_the_one_that_decided(runner: EncounterRunner) -> None:
+    # Overtaking, seen without camera noise: ground truth and image agree, and either cue decides CAR 162(3).
+    p = load_params()
+    p["quadrotor_sim"].update(forward_speed_mps=0.5, feature_noise_enabled=False)
+    for cue in ("truth", "image"):
+        r = EncounterRunner(p, vpc=runner.vpc, overtaking_cue=cue).run(overtaken_ahead())
+        assert (r.overtaking_cue, r.overtaking_truth, r.overtaking_image) == (cue, True, True), r
+        assert r.overtaking_image_reason == "overtaking" and r.rule == "CAR 162(4); CAR 162(3)"
+    # Head-on: not overtaking by either cue. The cue may come from the parameters; "truth" is the default
+    # and gives the same flight as "image" when both say no.
+    short = replace(head_on(), duration_s=3.0)
+    via_param = load_params()
+    via_param["avoidance_decision"]["overtaking_cue"] = "image"
+    image = EncounterRunner(via_param, vpc=runner.vpc).run(short)
+    truth = runner.run(short)
+    assert (truth.overtaking_cue, image.overtaking_cue) == ("truth", "image")
+    assert truth.overtaking_truth is False and truth.overtaking_image is False
+    assert truth.overtaking_image_reason in ("not_behind", "not_closing")
+    assert replace(strip_wall(image), overtaking_cue="truth") == strip_wall(truth)
+    # No decision, no cue values.
+    base = runner.run(short, avoidance=False)
+    assert (base.overtaking_truth, base.overtaking_image, base.overtaking_image_reason) == (None, None, "")

@@ -3,6 +3,13 @@
 Outcomes: ``collision`` (minimum range < 0.25 m), ``successful`` (no collision and the stopping
 criterion fired, i.e. J_psi* <= epsilon at some k > k_d) and ``unsuccessful`` (no collision, the
 criterion never fired). The same function runs the no-avoidance baseline (regular control only).
+
+Guarded mode (``resolution_supervisor.guard_enabled``, beyond the paper): ``k_d`` and ``k_s`` stay
+the first decision and the first stop, so "successful" means the criterion fired (and the guard let
+it stop) at least once, for the first decision or a re-decision. ``final_mode`` tells whether the
+last decision was stopped too (``resolved``) or the run ended avoiding; ``redecisions``,
+``k_s_last_s`` (the latest stop), ``guard_held_stop_s`` and ``guard_break_offs`` (spirals left for
+regular control without the criterion) say what the guard did.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from spiral_avoid.core.image_cue import check_cue
 from spiral_avoid.core.overtaking import is_overtaking
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.pipeline import AvoidancePipeline
@@ -50,6 +58,14 @@ class EncounterResult:
     colatitude_branch: str
     azimuth_branch: str
     rule: str
+    overtaking_cue: str
+    """The cue the decision used: truth or image (override when avoidance_decision.overtaking_override)."""
+    overtaking_truth: bool | None
+    """Ground-truth overtaking (CAR 162(3)) at k_d; None without a decision."""
+    overtaking_image: bool | None
+    """The image cue at k_d (:mod:`spiral_avoid.core.image_cue`); None without a decision."""
+    overtaking_image_reason: str
+    """Why the image cue said what it said (:data:`spiral_avoid.core.image_cue.REASONS`; '' without a decision)."""
     t_cpa_s: float
     r0_m: float
     miss_distance_m: float
@@ -58,6 +74,20 @@ class EncounterResult:
     frames_rejected: int
     sim_s: float
     wall_s: float
+    stop_reason: str = ""
+    """Why k_s fired: ``j_psi`` (J_psi* <= epsilon, the paper) or ``receding`` (guarded mode); '' never."""
+    redecisions: int = 0
+    """Guarded mode (beyond the paper): decisions after the first; 0 with the guard off."""
+    k_s_last_s: float | None = None
+    """Guarded mode: time of the latest stop, s (= k_s_s without re-decisions; None: never stopped)."""
+    guard_held_stop_s: float = 0.0
+    """Guarded mode: time during which J_psi* <= epsilon but the guard held the stop (collision course), s."""
+    guard_break_offs: int = 0
+    """Guarded mode: spirals left for regular control on a confirmed course, without the stopping criterion."""
+    final_mode: str = ""
+    """Supervisor mode at the end of the run: regular, avoiding or resolved."""
+    k_r_s: float | None = None
+    """Guarded mode: time of the first re-decision, s (k_s_s before it: the first decision's own stop)."""
 
     def as_row(self) -> dict[str, Any]:
         """Flat dict for CSV."""
@@ -82,12 +112,21 @@ class EncounterRunner:
 
     ``vpc`` reuses an existing controller; it must have been built from the same ``vpc_controller``
     section (a threshold sweep shares one VPC between settings that differ only elsewhere).
+    ``overtaking_cue`` ("truth" or "image") chooses the overtaking cue the decision uses; None takes
+    ``avoidance_decision.overtaking_cue`` of the parameters (so sweeps can set it as a parameter).
+    Both cues are evaluated and reported either way.
     """
 
     def __init__(
-        self, params: Mapping[str, Mapping[str, Any]] | None = None, *, vpc: SphericalVPC | None = None
+        self,
+        params: Mapping[str, Mapping[str, Any]] | None = None,
+        *,
+        vpc: SphericalVPC | None = None,
+        overtaking_cue: str | None = None,
     ) -> None:
         self.params = {k: dict(v) for k, v in (params or load_params()).items()}
+        cue = self.params["avoidance_decision"]["overtaking_cue"] if overtaking_cue is None else overtaking_cue
+        self.overtaking_cue = check_cue(str(cue))
         self.vpc = vpc if vpc is not None else SphericalVPC(VPCConfig.from_params(self.params["vpc_controller"]))
         sim = self.params["quadrotor_sim"]
         self.plant_cfg = PlantConfig.from_params(sim)
@@ -103,7 +142,7 @@ class EncounterRunner:
             speed_mps=enc.own_speed_mps,
         )
         camera = SphericalCamera(self.camera_cfg, camera_rng(enc), size_rng(enc))
-        pipeline = AvoidancePipeline(self.params, avoidance=avoidance, vpc=self.vpc)
+        pipeline = AvoidancePipeline(self.params, avoidance=avoidance, vpc=self.vpc, overtaking_cue=self.overtaking_cue)
         vt = np.asarray(enc.intruder_velocity_ned, dtype=float)
         return fly(
             plant,
@@ -116,6 +155,7 @@ class EncounterRunner:
             overtaking=lambda s, p: overtaking_flag(s, p, vt),
             size_camera=camera.observe_size,
             record=record,
+            skip_idle_frames=True,
         )
 
     def run(self, enc: Encounter, *, avoidance: bool = True) -> EncounterResult:
@@ -142,6 +182,10 @@ class EncounterRunner:
             colatitude_branch=d.colatitude.branch.value if d else "",
             azimuth_branch=d.azimuth.branch.value if d else "",
             rule=f"{d.colatitude.rule}; {d.azimuth.rule}" if d else "",
+            overtaking_cue=log.overtaking_source or self.overtaking_cue,
+            overtaking_truth=log.overtaking_truth,
+            overtaking_image=log.overtaking_image,
+            overtaking_image_reason=log.image_cue.reason if log.image_cue is not None else "",
             t_cpa_s=enc.t_cpa_s,
             r0_m=enc.r0_m,
             miss_distance_m=enc.miss_distance_m,
@@ -150,4 +194,11 @@ class EncounterRunner:
             frames_rejected=log.counters.frames_rejected if log.counters else 0,
             sim_s=enc.duration_s,
             wall_s=wall,
+            stop_reason=log.stop_reason,
+            redecisions=log.redecisions,
+            k_s_last_s=None if log.k_s_last is None else round(log.k_s_last * log.dt, 6),
+            guard_held_stop_s=round(log.guard_held_stop_s, 6),
+            guard_break_offs=log.guard_break_offs,
+            final_mode=log.final_mode,
+            k_r_s=None if log.k_r is None else round(log.k_r * log.dt, 6),
         )

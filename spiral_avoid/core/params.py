@@ -65,6 +65,23 @@ SCHEMA: dict[str, dict[str, ParamSpec]] = {
         "rate_bound_radps": _f(0.0, 1.0, "rad/s", "vs_sdot, expected feature-rate uncertainty"),
         "sigma_offset_rad": _f(0.0, math.pi / 2, "rad", "sigma_o*, Algorithm 1 offset"),
         "head_on_half_angle_rad": _f(0.0, math.pi / 2, "rad", "|gamma| counted as head-on"),
+        "overtaking_cue": ParamSpec(
+            "str", doc="truth | image: in-process runs decide with the sim's ground truth or the image cue "
+            "(spiral_avoid.core.image_cue); the node graph always uses the image cue"
+        ),
+        "overtaking_override": ParamSpec(
+            "bool", doc="decide with the manual 'overtaking' value instead of the cue; read at k_d", read_only=False
+        ),
+        "overtaking": ParamSpec(
+            "bool", doc="manual overtaking cue, used only when overtaking_override is true; read at k_d",
+            read_only=False,
+        ),
+        "nominal_intruder_size_m": _f(
+            1e-3, 100.0, "m", "nominal intruder size: scales the range of the image cue's heading estimate only"
+        ),
+        "overtaking_expansion_sigmas": _f(
+            0.0, 100.0, "", "image cue: closing needs an expansion rate above this many of its std"
+        ),
     },
     "vpc_controller": {
         "horizon": ParamSpec("int", 1, 100, "steps", "N, prediction horizon"),
@@ -88,6 +105,18 @@ SCHEMA: dict[str, dict[str, ParamSpec]] = {
         "vertical_rate_gain_per_s": _f(0.0, 100.0, "1/s", "regular-control vertical-rate gain"),
         "vertical_rate_integral_gain_per_s2": _f(0.0, 100.0, "1/s^2", "regular-control altitude (integral) gain"),
         "heading_gain_per_s": _f(0.0, 100.0, "1/s", "regular-control heading-hold gain"),
+        # guarded mode (spiral_avoid.core.guard), beyond the paper; in-process only, the node refuses it
+        "guard_enabled": ParamSpec("bool", doc="guarded mode (beyond the paper): hold stops, re-decide"),
+        "guard_miss_sizes": _f(0.0, 1e3, "sizes", "guard: collision course while the predicted miss <= this"),
+        "guard_expansion_sigmas": _f(0.0, 100.0, "", "guard: growing size while expansion rate > n std"),
+        "guard_confirm_sigmas": _f(0.0, 100.0, "", "guard: confirmed while the miss n std pessimistic is within it"),
+        "guard_window_s": _f(0.2, 60.0, "s", "guard: window of the world-frame LOS-rate fit"),
+        "guard_confirm_s": _f(0.0, 60.0, "s", "guard: time a collision course must persist before a re-decision"),
+        "guard_settle_s": _f(0.0, 600.0, "s", "guard: age of a decision before a persisting course re-decides"),
+        "guard_max_redecisions": ParamSpec("int", 0, 100, "", "guard: re-decisions per encounter at most"),
+        "guard_receding_stop_s": _f(0.0, 600.0, "s", "guard: stop once the size has shrunk this long (0 = off)"),
+        "guard_avoiding_action": ParamSpec("str", doc="guard: confirmed course while avoiding: redecide|regular|none"),
+        "guard_hold_vertical_speed_mps": _f(0.0, 100.0, "m/s", "guard: a stop is held only while |z_dot| <= this"),
     },
     "quadrotor_sim": {
         # plant (spiral_avoid.sim.plant)
@@ -116,10 +145,10 @@ SCHEMA: dict[str, dict[str, ParamSpec]] = {
         "camera_mount_rpy_rad": ParamSpec(
             "float_list", -math.pi, math.pi, "rad", "camera->body roll, pitch, yaw", True, 3
         ),
-        "intruder_size_m": _f(1e-3, 100.0, "m", "physical size the camera renders the intruder's angular size from"),
+        "intruder_size_m": _f(1e-3, 100.0, "m", "physical size the camera renders the angular size from"),
         "camera_size_noise_std": _f(0.0, 1.0, "", "relative (log-normal) std of the apparent angular size"),
         # encounters (spiral_avoid.sim.encounters)
-        "encounter_model": ParamSpec("str", doc="level | level-speed | per-axis-3d (spiral_avoid.sim.encounters)"),
+        "encounter_model": ParamSpec("str", doc="level | level-speed | per-axis-3d (sim.encounters)"),
         "t_cpa_min_s": _f(0.0, 1e4, "s", "time to closest approach, lower bound"),
         "t_cpa_max_s": _f(0.0, 1e4, "s", "time to closest approach, upper bound"),
         "r0_min_m": _f(0.0, 1e4, "m", "initial range, lower bound"),

@@ -6,6 +6,11 @@ nodes run the same stages in separate processes. Camera frames arrive at the ima
 rate. First detection ``k_d`` is the first control step at which the feature-rate filter is
 ready: its decision rates are as certain as the paper's vs_sdot assumes (see
 :mod:`spiral_avoid.core.rates`), because Algorithms 1-2 need the feature rates.
+
+Guarded mode (``resolution_supervisor.guard_enabled``, beyond the paper, off by default; in-process
+only for now: demo, campaign, replay) adds a collision-course monitor (:mod:`spiral_avoid.core.guard`)
+stepped in its own block of :meth:`AvoidancePipeline.control_step`: it can hold the supervisor's
+stop and take new decisions. Off, no guard code runs and every step is the paper's.
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.decision import Decision, DecisionConfig, decide
 from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.geometry import Mat3, derotate_bearing
+from spiral_avoid.core.guard import CollisionCourseMonitor, GuardConfig, GuardState, closes_height_gap
+from spiral_avoid.core.image_cue import ImageCue, ImageCueConfig, check_cue, image_overtaking_cue
 from spiral_avoid.core.rates import FeatureEstimate, FeatureRateFilter, RateFilterConfig
 from spiral_avoid.core.size_rate import SizeEstimate, SizeFilterConfig, SizeRateFilter
 from spiral_avoid.core.supervisor import Mode, ResolutionSupervisor, SupervisorConfig
@@ -68,6 +75,7 @@ class AvoidancePipeline:
         avoidance: bool = True,
         mount: Mat3 | None = None,
         vpc: SphericalVPC | None = None,
+        overtaking_cue: str = "truth",
     ) -> None:
         self.avoidance = avoidance
         self.mount = mount
@@ -79,10 +87,14 @@ class AvoidancePipeline:
         self.vpc = vpc if vpc is not None else SphericalVPC(VPCConfig.from_params(params["vpc_controller"]))
         self.vpc.reset()
         self.supervisor = ResolutionSupervisor(
-            SupervisorConfig.from_params(params["resolution_supervisor"], params["vpc_controller"]), dt=self.dt
+            SupervisorConfig.from_params(params["resolution_supervisor"], params["vpc_controller"]),
+            dt=self.dt,
+            guard=GuardConfig.from_params(params),
         )
+        self._init_guard()
         self.decision: Decision | None = None
-        self.overtaking = False
+        self.overtaking: bool | None = False
+        self._init_overtaking(params["avoidance_decision"], overtaking_cue)
         self.counters = PipelineCounters()
         self._last_frame_t: float | None = None
 
@@ -103,13 +115,17 @@ class AvoidancePipeline:
         roll: float,
         pitch: float,
         *,
-        overtaking: bool = False,
+        overtaking: bool | None = False,
         angular_size_rad: float | None = None,
+        own_velocity_ned: ArrayLike | None = None,
     ) -> FeatureEstimate | None:
         """Fuse one camera frame taken at ``t`` (s); returns None (and counts why) if rejected.
 
-        ``angular_size_rad`` is the intruder's apparent size in the same frame, when the camera
-        reports one; a bad size is counted as a rejection but does not reject the bearing."""
+        ``overtaking`` is the ground-truth cue of this instant (cue "truth"; None: no ground truth,
+        e.g. a replayed bag, which cue "truth" reads as False). ``angular_size_rad`` is
+        the intruder's apparent size in the same frame, when the camera reports one; a bad size is
+        counted as a rejection but does not reject the bearing. ``own_velocity_ned`` (m/s), the
+        autopilot's velocity at ``t``, is kept for the image overtaking cue (a bad one likewise)."""
         try:
             f = derotate_bearing(bearing_cam, roll, pitch, mount=self.mount)
             est = self.filter.update(t, f.sigma, f.gamma)
@@ -119,6 +135,8 @@ class AvoidancePipeline:
         self.counters.frames_accepted += 1
         self.overtaking = overtaking
         self._last_frame_t = t
+        if own_velocity_ned is not None:
+            self._take_velocity(t, own_velocity_ned)
         if angular_size_rad is not None:
             try:
                 self.size_filter.update(t, angular_size_rad)
@@ -133,12 +151,138 @@ class AvoidancePipeline:
         if len(self.counters.rejections) < 100:
             self.counters.rejections.append(f"t={t:.3f}: {exc}")
 
+    @property
+    def needs_frames(self) -> bool:
+        """Whether camera frames can still change what this pipeline commands: not without
+        avoidance (regular control alone), nor once the paper's supervisor has resolved (it never
+        switches back); always in guarded mode, whose monitor may re-decide after a stop."""
+        return self.avoidance and (self.guard is not None or self.supervisor.mode is not Mode.RESOLVED)
+
     def size_estimate(self, t: float) -> SizeEstimate | None:
         """The apparent-size estimate predicted to ``t`` (s), or None before the first size."""
         return None if self._last_size_t is None else self.size_filter.estimate(t)
 
+    # --- overtaking cue at k_d ---------------------------------------------------------------------
+
+    def _init_overtaking(self, p: Mapping[str, Any], cue: str) -> None:
+        self.overtaking_cue = check_cue(cue)
+        self.image_cue_cfg = ImageCueConfig.from_params(p)
+        self.overtaking_override: bool | None = bool(p["overtaking"]) if bool(p["overtaking_override"]) else None
+        """The manual value (``avoidance_decision.overtaking`` when ``overtaking_override``), else None."""
+        self.overtaking_truth: bool | None = None
+        """Ground truth at k_d: the flag passed with the latest frame (None before k_d or without truth)."""
+        self.overtaking_image: bool | None = None
+        """The image cue at k_d (None before k_d); :attr:`image_cue` says how it came about."""
+        self.image_cue: ImageCue | None = None
+        self.overtaking_used: bool | None = None
+        """The value Algorithms 1-2 got at k_d; :attr:`overtaking_source` names it: truth, image or override."""
+        self.overtaking_source = ""
+        self._own_velocity: tuple[float, float, float] | None = None
+
+    def _take_velocity(self, t: float, v: ArrayLike) -> None:
+        a = np.asarray(v, dtype=float).reshape(-1)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            self._own_velocity = None
+            self._reject(t, InvalidInputError(f"own velocity must be 3 finite numbers, got {a.tolist()}"))
+            return
+        self._own_velocity = (float(a[0]), float(a[1]), float(a[2]))
+
+    def _overtaking_at_kd(self, t: float, psi: float, omega: float, est: FeatureEstimate) -> bool:
+        """Evaluate both cues at k_d (kept on the pipeline) and return the one that decides."""
+        self.overtaking_truth = None if self.overtaking is None else bool(self.overtaking)
+        self.image_cue = image_overtaking_cue(
+            est, self.size_estimate(t), psi=psi, omega=omega, own_velocity_ned=self._own_velocity,
+            cfg=self.image_cue_cfg,
+        )
+        self.overtaking_image = self.image_cue.overtaking
+        if self.overtaking_override is not None:
+            used, source = self.overtaking_override, "override"
+        elif self.overtaking_cue == "image":
+            used, source = self.overtaking_image, "image"
+        else:
+            used, source = bool(self.overtaking_truth), "truth"
+        self.overtaking_used, self.overtaking_source = used, source
+        return used
+
+    # --- guarded mode (open: beyond the paper; spiral_avoid.core.guard) ----------------------------
+
+    def _init_guard(self) -> None:
+        g = self.supervisor.guard
+        self.guard = CollisionCourseMonitor(g) if g is not None and self.avoidance else None
+        """The collision-course monitor in guarded mode (``guard_enabled``), else None (the paper)."""
+        self.guard_state: GuardState | None = None
+        self.guard_events: list[str] = []
+        """One line per re-decision: time, why, the new branches."""
+        self._guard_frame_t: float | None = None
+        self._first_decision: Decision | None = None
+        self._guard_mode = self.supervisor.mode
+
+    @property
+    def first_decision(self) -> Decision | None:
+        """The decision taken at k_d (a re-decision, guarded mode only, replaces :attr:`decision`)."""
+        return self._first_decision if self._first_decision is not None else self.decision
+
+    def _guard_step(
+        self, k: int, t: float, psi: float, omega: float, est: FeatureEstimate | None
+    ) -> GuardState | None:
+        """Feed the monitor at new frames, step it, re-decide when the supervisor says so.
+
+        At each frame the feature filter fused, the monitor gets its colatitude, its azimuth plus the
+        heading of the step (the world azimuth) and the size filter's apparent size."""
+        mon, sup = self.guard, self.supervisor
+        if mon is None or est is None or not math.isfinite(psi):
+            return None
+        if self._guard_mode is Mode.AVOIDING and sup.mode is not Mode.AVOIDING:
+            mon.restart()  # the spiral stopped: a collision course must show in regular flight itself
+        ft = self._last_frame_t
+        if ft is not None and ft != self._guard_frame_t:  # a frame was fused: its LOS in the world frame
+            if self.filter.frames == 1:
+                mon.restart()  # the feature filter restarted (first frame or a gap)
+            size = self.size_estimate(t)
+            mon.add_frame(ft, est.sigma, wrap(est.gamma + wrap(psi)), size.angular_size_rad if size else None)
+            self._guard_frame_t = ft
+        state = mon.step(t)
+        self.guard_state = state
+        if est.ready and sup.redecision_due(k, state):
+            new = decide(
+                est.sigma,
+                est.gamma,
+                est.decision_sigma_dot,
+                est.decision_gamma_dot,
+                overtaking=self._overtaking_now(t, psi, omega, est),
+                cfg=self.decision_cfg,
+            )
+            if closes_height_gap(est.sigma, new.sigma_ref):
+                was = sup.mode
+                sup.decline_redecision(k)
+                mon.restart()  # a re-decision needs a new confirmation from here on
+                self.guard_events.append(
+                    f"t={t:.3f} s: re-decision declined ({was.value} -> {sup.mode.value}): {new.branch} would move "
+                    f"the intruder from {math.degrees(est.sigma):.0f} to {math.degrees(new.sigma_ref):.0f} deg"
+                )
+            else:
+                if self._first_decision is None:
+                    self._first_decision = self.decision
+                self.decision = new
+                sup.redecide(k, wrap(psi))
+                self.vpc.reset()
+                self.guard_events.append(
+                    f"t={t:.3f} s: re-decision {sup.redecisions}: {state.reason}; {new.branch}"
+                )
+        self._guard_mode = sup.mode
+        return state
+
+    def _overtaking_now(self, t: float, psi: float, omega: float, est: FeatureEstimate) -> bool:
+        """The overtaking cue from the source the decision at k_d used, evaluated at ``t``; the k_d record is kept."""
+        kept = (self.overtaking_truth, self.overtaking_image, self.image_cue, self.overtaking_used,
+                self.overtaking_source)
+        used = self._overtaking_at_kd(t, psi, omega, est)
+        (self.overtaking_truth, self.overtaking_image, self.image_cue, self.overtaking_used,
+         self.overtaking_source) = kept
+        return used
+
     def control_step(self, k: int, t: float, z_dot: float, psi: float, omega: float) -> ControlRecord:
-        """Run decision (once), VPC and supervisor at control step ``k``, time ``t`` (s).
+        """Run decision (once; guarded mode may re-decide), VPC and supervisor at step ``k``, time ``t`` (s).
 
         ``z_dot`` (m/s, down positive), ``psi`` heading (rad), ``omega`` yaw rate (rad/s) are the
         vehicle's measured states.
@@ -154,10 +298,13 @@ class AvoidancePipeline:
                 est.gamma,
                 est.decision_sigma_dot,
                 est.decision_gamma_dot,
-                overtaking=self.overtaking,
+                overtaking=self._overtaking_at_kd(t, psi, omega, est),
                 cfg=self.decision_cfg,
             )
             sup.detect(k, wrap(psi))
+        # --- guarded mode (open: beyond the paper): collision-course monitor, re-decisions -------
+        gs = self._guard_step(k, t, psi, omega, est) if self.guard is not None else None
+        # ------------------------------------------------------------------------------------------
         res: VPCResult | None = None
         if sup.mode is Mode.AVOIDING and self.decision is not None and est is not None:
             x = np.array([z_dot, wrap(psi) if math.isfinite(psi) else psi, omega, est.sigma, est.gamma])
@@ -173,9 +320,10 @@ class AvoidancePipeline:
                 vpc_u=(float(res.u[0]), float(res.u[1])),
                 vpc_ok=est is not None and est.ready and not res.fallback,
                 psi=psi_w,
+                guard_state=gs,
             )
         else:
-            out = sup.step(k, z_dot, psi=psi_w)
+            out = sup.step(k, z_dot, psi=psi_w, guard_state=gs)
         return ControlRecord(
             k=k,
             t=t,

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from spiral_avoid.core.decision import Decision
+from spiral_avoid.core.image_cue import ImageCue
 from spiral_avoid.core.pipeline import AvoidancePipeline, PipelineCounters
 from spiral_avoid.core.supervisor import Mode
 
@@ -64,12 +65,34 @@ class FlightLog:
     min_range_m: float = math.inf
     t_min_range_s: float = math.nan
     decision: Decision | None = None
+    """The decision at k_d (guarded mode: the first; re-decisions are in the pipeline's guard_events)."""
     k_d: int | None = None
     k_s: int | None = None
     dt: float = 0.025
     counters: PipelineCounters | None = None
+    stop_reason: str = ""
+    """Why the first stop fired: ``j_psi`` (the paper's criterion) or ``receding`` (guarded mode)."""
     min_j_psi: float = math.inf
     """Smallest J_psi* seen while avoiding (inf when never computed)."""
+    redecisions: int = 0
+    """Guarded mode: decisions taken after the first (0 with the guard off)."""
+    k_s_last: int | None = None
+    """Guarded mode: step of the latest stop (= k_s without re-decisions)."""
+    guard_held_stop_s: float = 0.0
+    """Guarded mode: time (s) during which J_psi* <= epsilon but the guard held the stop."""
+    guard_break_offs: int = 0
+    """Guarded mode: spirals left for regular control without the stopping criterion."""
+    final_mode: str = ""
+    """The supervisor's mode at the end: regular, avoiding or resolved."""
+    k_r: int | None = None
+    """Guarded mode: step of the first re-decision (None: none)."""
+    overtaking_truth: bool | None = None
+    """Ground-truth overtaking cue at k_d (None: no decision, or no ground truth)."""
+    overtaking_image: bool | None = None
+    """The image overtaking cue at k_d (None: no decision); :attr:`image_cue` says why."""
+    overtaking_source: str = ""
+    """Which value the decision used: truth, image or override ('' without a decision)."""
+    image_cue: ImageCue | None = None
 
     @property
     def k_d_s(self) -> float | None:
@@ -94,11 +117,13 @@ class FlightLog:
 
 
 def segment_min_distance(d0: NDArray[np.float64], d1: NDArray[np.float64]) -> tuple[float, float]:
-    """Minimum of |d0 + s (d1 - d0)| for s in [0, 1]; returns (distance, s)."""
-    dd = d1 - d0
-    den = float(dd @ dd)
-    s = 0.0 if den < 1e-18 else min(1.0, max(0.0, -float(d0 @ dd) / den))
-    return float(np.linalg.norm(d0 + s * dd)), s
+    """Minimum of |d0 + s (d1 - d0)| for s in [0, 1]; returns (distance, s). Scalar arithmetic:
+    this runs every control period of every campaign flight, where numpy's per-call cost dominates."""
+    a0, a1, a2 = float(d0[0]), float(d0[1]), float(d0[2])
+    b0, b1, b2 = float(d1[0]) - a0, float(d1[1]) - a1, float(d1[2]) - a2
+    den = b0 * b0 + b1 * b1 + b2 * b2
+    s = 0.0 if den < 1e-18 else min(1.0, max(0.0, -(a0 * b0 + a1 * b1 + a2 * b2) / den))
+    return math.sqrt((a0 + s * b0) ** 2 + (a1 + s * b1) ** 2 + (a2 + s * b2) ** 2), s
 
 
 def fly(
@@ -113,11 +138,16 @@ def fly(
     overtaking: Callable[[Any, NDArray[np.float64]], bool] | None = None,
     size_camera: Callable[[Any, NDArray[np.float64]], float] | None = None,
     record: bool = True,
+    skip_idle_frames: bool = False,
 ) -> FlightLog:
     """Fly ``duration_s`` of sim time; returns the log with k_d, k_s and the minimum range.
 
     ``size_camera`` (own state, intruder position) -> apparent angular size (rad), taken with each
-    frame when given."""
+    frame when given. Each frame also hands the pipeline the vehicle's velocity (NED, m/s), what an
+    autopilot reports, for the image overtaking cue. ``skip_idle_frames`` takes no frame the
+    pipeline cannot use any more (:attr:`AvoidancePipeline.needs_frames`: without avoidance, or
+    once the paper's supervisor has resolved); the outcome is the same, the campaign runs faster,
+    and a recorder that wants every frame leaves it off."""
     dt = pipeline.dt
     steps = round(duration_s / dt)
     frame_every = max(1, round(image_period_s / dt))
@@ -139,10 +169,11 @@ def fly(
         prev_rel = rel
         if k == steps:
             break
-        if k % frame_every == 0:
+        if k % frame_every == 0 and (pipeline.needs_frames or not skip_idle_frames):
             ov = overtaking(s, intr) if overtaking is not None else False
             size = size_camera(s, intr) if size_camera is not None else None
-            pipeline.on_frame(t, camera(s, intr), s.roll, s.pitch, overtaking=ov, angular_size_rad=size)
+            pipeline.on_frame(t, camera(s, intr), s.roll, s.pitch, overtaking=ov, angular_size_rad=size,
+                              own_velocity_ned=s.velocity)
         rec = pipeline.control_step(k, t, float(s.velocity[2]), s.yaw, s.yaw_rate)
         if record:
             log.t.append(t)
@@ -158,8 +189,14 @@ def fly(
             log.gamma.append(rec.gamma)
             log.yaw.append(s.yaw)
         plant.step(rec.thrust_n, rec.yaw_rate_cmd_radps, dt)
-    log.decision = pipeline.decision
+    log.decision = pipeline.first_decision
     log.k_d, log.k_s = pipeline.k_d, pipeline.k_s
     log.counters = pipeline.counters
     log.min_j_psi = pipeline.supervisor.min_j_psi
+    sup = pipeline.supervisor
+    log.redecisions, log.k_s_last, log.guard_held_stop_s = sup.redecisions, sup.k_s_last, sup.guard_held_steps * dt
+    log.guard_break_offs, log.final_mode, log.k_r = sup.break_offs, sup.mode.value, sup.k_r
+    log.stop_reason = sup.stop_reason
+    log.overtaking_truth, log.overtaking_image = pipeline.overtaking_truth, pipeline.overtaking_image
+    log.overtaking_source, log.image_cue = pipeline.overtaking_source, pipeline.image_cue
     return log
