@@ -24,9 +24,9 @@ $(STAMP): requirements.txt
 
 venv: $(STAMP)
 
-# The six node processes over DDS and UDP MAVLink, recorded to a bag and plotted. Seed 13: t_cpa 9.2 s,
-# 24 s of sim time at rate 1 (about 35 s of wall time); resolves without collision, the stop fires.
-DEMO_ARGS ?= --encounter collision --seed 13 --rate 1
+# The six node processes over DDS and UDP MAVLink, recorded to a bag and plotted. Seed 150: t_cpa 10.1 s,
+# 25 s of sim time at rate 1 (about 35 s of wall time); resolves without collision, the stop fires.
+DEMO_ARGS ?= --encounter collision --seed 150 --rate 1
 
 demo: $(STAMP)
 	rm -rf $(OUT)/demo/bag

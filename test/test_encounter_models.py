@@ -9,9 +9,8 @@ with the same rule integrated analytically, so a generator that draws anything e
 from __future__ import annotations
 
 import math
-from dataclasses import replace
-
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest

@@ -57,7 +57,7 @@ from spiral_avoid.nodes.realtime import GRAPH_PRIORITIES
 from spiral_avoid.sim.encounters import EncounterConfig, generate_encounter
 
 ROOT = Path(__file__).resolve().parents[1]
-KIND, SEED = "collision", 13  # t_cpa 9.2 s, r0 3.0 m: 24 s of sim time, about 30 s of wall time at rate 1
+KIND, SEED = "collision", 150  # t_cpa 10.1 s, r0 1.0 m: 25 s of sim time, about 30 s of wall time at rate 1
 RATE = 1.0
 MIN_RANGE_TOL_M = 0.1
 K_S_TOL_S = 0.5

@@ -4,7 +4,7 @@
 [--seed N] [--json]``
 
 Brings the graph up with :mod:`spiral_avoid.launch` and flies ``--duration`` s of sim time (default
-300 s, ``--quick`` 20 s) of a collision encounter whose stopping criterion does not fire (seed 5),
+300 s, ``--quick`` 20 s) of a collision encounter whose stopping criterion does not fire (per-axis-3d seed 5),
 so the VPC runs for the whole run. By default it does so twice in one invocation: with the kernel's
 normal scheduling (the baseline) and with the launcher's ``--realtime`` (every node ``SCHED_FIFO``,
 :mod:`spiral_avoid.nodes.realtime`), and prints both. Measured over the running phase only:
@@ -54,7 +54,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +70,7 @@ from spiral_avoid.sim.encounters import EncounterConfig, generate_encounter
 DEFAULT_DURATION_S = 300.0
 QUICK_DURATION_S = 20.0
 DEFAULT_SEED = 5
+BENCH_ENCOUNTER_MODEL = "per-axis-3d"
 LOOP_NODES = (
     ("quadrotor_sim", "/clock published"),
     ("vpc_controller", "VPC timer callback"),
@@ -485,7 +486,9 @@ def bench_once(
     """One launch of the graph with the tap and the probe; (launch exit status, results)."""
     params = load_params()
     period = float(params["resolution_supervisor"]["control_period_s"])
-    enc = generate_encounter("collision", seed, EncounterConfig.from_params(params["quadrotor_sim"]))
+    # the stress-3d model's seed 5 never stops avoiding, so the VPC runs the whole benchmark
+    enc_cfg = replace(EncounterConfig.from_params(params["quadrotor_sim"]), model=BENCH_ENCOUNTER_MODEL)
+    enc = generate_encounter("collision", seed, enc_cfg)
     bridge_port = free_udp_port()
     tap = MavlinkTap(bridge_port, realtime_priority=GRAPH_PRIORITIES["mavlink_bridge"] if realtime else 0)
     # in both modes: a witness of the machine, not of the graph (it costs ~1 % of a core)

@@ -16,9 +16,9 @@ from typing import Any
 
 from tqdm import tqdm
 
-from spiral_avoid.campaign.encounter_run import EncounterResult, EncounterRunner
+from spiral_avoid.campaign.encounter_run import OUTCOMES, EncounterResult, EncounterRunner
 from spiral_avoid.campaign.engines import jobs_for, run_local, run_ray
-from spiral_avoid.campaign.plots import plot_flight, plot_tracks
+from spiral_avoid.campaign.plots import plot_flight, plot_r0, plot_tracks
 from spiral_avoid.campaign.report import summarise, table_markdown, write_csv, write_summary
 from spiral_avoid.campaign.sweep import SWEEP_HELP, sweep_main
 from spiral_avoid.core.errors import SpiralAvoidError
@@ -123,9 +123,12 @@ def make_plots(
     eps = float(params["resolution_supervisor"]["epsilon"])
     by_index = {e.index: e for e in encounters}
     for kind in ("collision", "non-collision", "random"):
-        chosen = [r for r in avoid if r.kind == kind][:per_type]
-        if not chosen:
+        of_kind = [r for r in avoid if r.kind == kind]
+        if not of_kind:
             continue
+        by_outcome = {o: [r.r0_m for r in of_kind if r.outcome == o] for o in OUTCOMES}
+        plot_r0(by_outcome, out / f"r0_{kind}.png", title=f"initial range of the {len(of_kind)} {kind} encounters")
+        chosen = of_kind[:per_type]
         logs = [runner.fly(by_index[r.index], record=True) for r in chosen]
         plot_tracks(logs, out / f"tracks_{kind}.png", title=f"{len(logs)} {kind} encounters (k_s: green squares)")
         worst = min(range(len(chosen)), key=lambda i: chosen[i].min_range_m)

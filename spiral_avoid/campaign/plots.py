@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -76,6 +76,25 @@ def plot_tracks(logs: Sequence[FlightLog], path: Path, *, title: str) -> Path:
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_r0(r0_by_outcome: Mapping[str, Sequence[float]], path: Path, *, title: str) -> Path:
+    """Histogram of the initial range r0 (m), stacked by outcome, with the 3 m line of Section V.B."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    bins = [float(b) for b in range(41)]
+    colours = {"collision": "r", "successful": "g", "unsuccessful": "0.6"}
+    labels = [k for k in ("collision", "successful", "unsuccessful") if r0_by_outcome.get(k)]
+    ax.hist([np.asarray(r0_by_outcome[k]) for k in labels], bins=bins, stacked=True,
+            color=[colours[k] for k in labels], label=labels)
+    ax.axvline(3.0, color="k", ls=":", lw=1.0, label="3 m (the paper's close starts)")
+    ax.set_xlabel("initial range r0 (m)")
+    ax.set_ylabel("encounters")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

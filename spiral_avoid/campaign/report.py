@@ -71,8 +71,63 @@ def summarise(
     summary["sim_s"] = sim_s
     summary["sim_s_per_wall_s"] = sim_s / wall_s if wall_s > 0 else None
     summary["vpc_fallbacks"] = sum(r.vpc_fallbacks for r in avoid)
+    summary["overtaking_cue_agreement"] = overtaking_agreement(avoid)
+    summary["initial_range"] = initial_range_stats(avoid)
+    summary["redecisions"] = sum(r.redecisions for r in avoid)
+    summary["successful_by_stop_reason"] = {
+        key: {why: sum(r.outcome == "successful" and r.stop_reason == why for r in avoid if r.kind == kind)
+              for why in ("j_psi", "receding")}
+        for kind, key in TYPE_KEYS.items() if any(r.kind == kind for r in avoid)
+    }
+    summary["flight_wall_s"] = flight_wall_stats(avoid, base)
     summary["meta"] = meta
     return summary
+
+
+def overtaking_agreement(results: Sequence[EncounterResult]) -> dict[str, Any]:
+    """Confusion table of the image-derived overtaking cue against ground truth at k_d.
+
+    Keys ``truth_<t>_image_<i>`` count the encounters with a decision whose ground truth was ``t``
+    and whose image cue said ``i``; ``agreement`` is the fraction on the diagonal."""
+    decided = [r for r in results if r.overtaking_truth is not None and r.overtaking_image is not None]
+    table = {
+        f"truth_{t}_image_{i}": sum(r.overtaking_truth is t and r.overtaking_image is i for r in decided)
+        for t in (True, False)
+        for i in (True, False)
+    }
+    agree = table["truth_True_image_True"] + table["truth_False_image_False"]
+    return {**table, "n": len(decided), "agreement": agree / len(decided) if decided else None,
+            "cue_used": sorted({r.overtaking_cue for r in results})}
+
+
+def initial_range_stats(results: Sequence[EncounterResult], close_m: float = 3.0) -> dict[str, Any]:
+    """Per type: r0 quantiles (m), how many started within ``close_m`` and how those ended."""
+    out: dict[str, Any] = {}
+    for kind, key in TYPE_KEYS.items():
+        rs = sorted((r for r in results if r.kind == kind), key=lambda r: r.r0_m)
+        if not rs:
+            continue
+        q = [rs[min(len(rs) - 1, int(f * len(rs)))].r0_m for f in (0.1, 0.5, 0.9)]
+        close = [r for r in rs if r.r0_m < close_m]
+        out[key] = {
+            "r0_p10_m": q[0], "r0_median_m": q[1], "r0_p90_m": q[2],
+            f"within_{close_m:g}_m": len(close),
+            f"collisions_within_{close_m:g}_m": sum(r.outcome == "collision" for r in close),
+            "collisions": sum(r.outcome == "collision" for r in rs),
+        }
+    return out
+
+
+def flight_wall_stats(avoid: Sequence[EncounterResult], base: Sequence[EncounterResult]) -> dict[str, Any]:
+    """Wall time per flight (s): median and p99 with and without avoidance."""
+
+    def stats(rs: Sequence[EncounterResult]) -> dict[str, float] | None:
+        if not rs:
+            return None
+        w = sorted(r.wall_s for r in rs)
+        return {"median": w[len(w) // 2], "p99": w[min(len(w) - 1, math.ceil(0.99 * len(w)) - 1)], "n": len(w)}
+
+    return {"avoidance": stats(avoid), "baseline": stats(base)}
 
 
 def _jsonable(x: Any) -> Any:
@@ -122,7 +177,25 @@ def table_markdown(summary: dict[str, Any]) -> str:
         lo, hi = rr["ci95"]
         lines += ["", f"Risk ratio P(collision | avoidance) / P(collision | none) = {rr['value']:.4f} "
                   f"(95 % CI {lo:.4f} - {hi:.4f})."]
+    lines += _agreement_markdown(summary.get("overtaking_cue_agreement") or {})
     return "\n".join(lines) + "\n"
+
+
+def _agreement_markdown(a: dict[str, Any]) -> list[str]:
+    if not a or not a.get("n"):
+        return []
+    used = ", ".join(a.get("cue_used", []))
+    return [
+        "",
+        f"Overtaking cue at k_d, image against ground truth (CAR 162(3)); the decision used: {used}:",
+        "",
+        "| | image: overtaking | image: not overtaking |",
+        "|---|---|---|",
+        f"| truth: overtaking | {a['truth_True_image_True']} | {a['truth_True_image_False']} |",
+        f"| truth: not overtaking | {a['truth_False_image_True']} | {a['truth_False_image_False']} |",
+        "",
+        f"Agreement {a['agreement']:.3f} over {a['n']} decisions.",
+    ]
 
 
 def write_csv(path: Path, avoid: Sequence[EncounterResult], base: Sequence[EncounterResult]) -> None:
