@@ -128,7 +128,8 @@ class EncounterConfig:
         if not 0.0 <= self.miss_distance_min_m <= self.miss_distance_max_m:
             raise ParameterError("quadrotor_sim: need 0 <= miss_distance_min_m <= miss_distance_max_m")
         if self.model not in MODELS:
-            raise ParameterError(f"quadrotor_sim: encounter_model must be one of {', '.join(MODELS)} (got {self.model!r})")
+            known = ", ".join(MODELS)
+            raise ParameterError(f"quadrotor_sim: encounter_model must be one of {known} (got {self.model!r})")
 
 
 @dataclass(frozen=True)
