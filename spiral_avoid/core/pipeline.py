@@ -244,14 +244,7 @@ class AvoidancePipeline:
         state = mon.step(t)
         self.guard_state = state
         if est.ready and sup.redecision_due(k, state):
-            new = decide(
-                est.sigma,
-                est.gamma,
-                est.decision_sigma_dot,
-                est.decision_gamma_dot,
-                overtaking=self._overtaking_now(t, psi, omega, est),
-                cfg=self.decision_cfg,
-            )
+            new = self._decide(est, self._overtaking_now(t, psi, omega, est))
             if closes_height_gap(est.sigma, new.sigma_ref):
                 was = sup.mode
                 sup.decline_redecision(k)
@@ -271,6 +264,11 @@ class AvoidancePipeline:
                 )
         self._guard_mode = sup.mode
         return state
+
+    def _decide(self, est: FeatureEstimate, overtaking: bool) -> Decision:
+        """Algorithms 1-2 on the features and decision rates of ``est``."""
+        return decide(est.sigma, est.gamma, est.decision_sigma_dot, est.decision_gamma_dot,
+                      overtaking=overtaking, cfg=self.decision_cfg)
 
     def _overtaking_now(self, t: float, psi: float, omega: float, est: FeatureEstimate) -> bool:
         """The overtaking cue from the source the decision at k_d used, evaluated at ``t``; the k_d record is kept."""
@@ -293,14 +291,7 @@ class AvoidancePipeline:
         sup = self.supervisor
         psi_w = wrap(psi) if math.isfinite(psi) else None
         if self.avoidance and sup.k_d is None and est is not None and est.ready and math.isfinite(psi):
-            self.decision = decide(
-                est.sigma,
-                est.gamma,
-                est.decision_sigma_dot,
-                est.decision_gamma_dot,
-                overtaking=self._overtaking_at_kd(t, psi, omega, est),
-                cfg=self.decision_cfg,
-            )
+            self.decision = self._decide(est, self._overtaking_at_kd(t, psi, omega, est))
             sup.detect(k, wrap(psi))
         # --- guarded mode (open: beyond the paper): collision-course monitor, re-decisions -------
         gs = self._guard_step(k, t, psi, omega, est) if self.guard is not None else None
