@@ -40,8 +40,8 @@ from spiral_avoid.core.params import load_params
 from spiral_avoid.sim.encounters import Encounter, EncounterConfig, generate_encounter
 
 ROOT = Path(__file__).resolve().parents[1]
-SEED = 5
-"""collision encounter 5: decision below/static | outside, k_d = 44, k_s = 152 in-process."""
+SEED = 107
+"""collision encounter 107: decision above/static | outside, k_d = 44, k_s = 132 in-process."""
 EPOCH_NS = 1_760_000_000_000_000_000
 """Wall-clock origin of the Jazzy-style bag (Oct 2025), ns."""
 INPUT_TOPICS = ("/camera/bearing", "/vehicle/attitude", "/vehicle/velocity")

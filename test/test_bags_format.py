@@ -70,7 +70,7 @@ def test_flight_bag_layout(flight: tuple[Path, Any]) -> None:
         assert qos["durability"] == ("transient_local" if t.latched else "volatile")
         assert by_name[t.name]["message_count"] == bag.topics[t.name].count > 0
     enc = bag.custom_data["encounter.json"]
-    assert '"seed": 5' in enc and bag.custom_data["encounter.kind"] == "collision"
+    assert '"seed": 107' in enc and bag.custom_data["encounter.kind"] == "collision"
     # log time = header stamp (sim time) for every stamped message
     for m in bag.on(topics.ATTITUDE.name)[:50]:
         st = bag.decode(m).header.stamp
@@ -116,9 +116,9 @@ def test_mcap_ros2_decodes_every_message(flight: tuple[Path, Any]) -> None:
                 decision = decoded
         assert n == len(bag.messages)
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-    assert decision is not None and "colatitude below/static" in decision.message
+    assert decision is not None and "colatitude above/static" in decision.message
     assert yaml.safe_load(metadata["rosbag2"]["serialized_metadata"])["message_count"] == n
-    assert '"seed": 5' in metadata["spiral_avoid.encounter"]["json"]
+    assert '"seed": 107' in metadata["spiral_avoid.encounter"]["json"]
 
 
 def test_writer_is_deterministic(tmp_path: Path) -> None:

@@ -41,7 +41,7 @@ from rosbags.highlevel import AnyReader
 from spiral_avoid.bags.reader import read_bag
 from spiral_avoid.bags.replay import main as replay_main
 
-GRAPH_SEED = 5
+GRAPH_SEED = 107
 GRAPH_DURATION_S = 8.0
 GRAPH_RATE = 2.0
 K_S_SLACK_GRAPH_RUN = 4
