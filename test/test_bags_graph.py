@@ -7,13 +7,14 @@ setpoint equals the offline setpoint of the same step or of the step before with
 of the same step to 1e-9 for at least 95 % of the steps. The supervisor and the VPC tick on the same
 ``/clock`` update, and the supervisor waits for the VPC output of its own step (lock step, see
 ``resolution_supervisor``), so while avoiding it applies the command of the same step as the
-in-process pipeline (and offline replay) does: measured, every avoiding step of seed 0 (134/134)
-to 1e-9. The replay starts the supervisor with a long wait (``SUPERVISOR_WAIT_S``, 0.2 s of wall
-time; half a control period in flight, which a loaded CI machine overran in 11 of 134 steps);
+in-process pipeline (and offline replay) does: measured, every avoiding step of seed 107 (89/89;
+of the earlier seed 0, 134/134) to 1e-9. The replay starts the supervisor with a long wait
+(``SUPERVISOR_WAIT_S``, 0.2 s of wall time; half a control period in flight, which a loaded CI
+machine overran in 11 of 134 steps);
 a step whose wait still expired flies the previous step's command, the report counts those, and
 the one-step slack is for them. The 0.01 covers regular control: before ``k_d`` the graph's
 heading hold starts from a heading sampled at another step (about 2e-4 rad/s of yaw-rate offset
-on seed 0), and after ``k_s`` it holds the heading it had when it resumed.
+on the earlier seed 0), and after ``k_s`` it holds the heading it had when it resumed.
 """
 
 from __future__ import annotations
