@@ -187,20 +187,25 @@ class AvoidancePipeline:
             return
         self._own_velocity = (float(a[0]), float(a[1]), float(a[2]))
 
-    def _overtaking_at_kd(self, t: float, psi: float, omega: float, est: FeatureEstimate) -> bool:
-        """Evaluate both cues at k_d (kept on the pipeline) and return the one that decides."""
-        self.overtaking_truth = None if self.overtaking is None else bool(self.overtaking)
-        self.image_cue = image_overtaking_cue(
+    def _overtaking_cues(
+        self, t: float, psi: float, omega: float, est: FeatureEstimate
+    ) -> tuple[bool | None, ImageCue, bool, str]:
+        """Both cues at ``t``: (ground truth or None, the image cue, the value that decides, its source)."""
+        truth = None if self.overtaking is None else bool(self.overtaking)
+        cue = image_overtaking_cue(
             est, self.size_estimate(t), psi=psi, omega=omega, own_velocity_ned=self._own_velocity,
             cfg=self.image_cue_cfg,
         )
-        self.overtaking_image = self.image_cue.overtaking
         if self.overtaking_override is not None:
-            used, source = self.overtaking_override, "override"
-        elif self.overtaking_cue == "image":
-            used, source = self.overtaking_image, "image"
-        else:
-            used, source = bool(self.overtaking_truth), "truth"
+            return truth, cue, self.overtaking_override, "override"
+        if self.overtaking_cue == "image":
+            return truth, cue, cue.overtaking, "image"
+        return truth, cue, bool(truth), "truth"
+
+    def _overtaking_at_kd(self, t: float, psi: float, omega: float, est: FeatureEstimate) -> bool:
+        """Evaluate both cues at k_d, keep them on the pipeline, and return the one that decides."""
+        truth, cue, used, source = self._overtaking_cues(t, psi, omega, est)
+        self.overtaking_truth, self.image_cue, self.overtaking_image = truth, cue, cue.overtaking
         self.overtaking_used, self.overtaking_source = used, source
         return used
 
@@ -244,7 +249,7 @@ class AvoidancePipeline:
         state = mon.step(t)
         self.guard_state = state
         if est.ready and sup.redecision_due(k, state):
-            new = self._decide(est, self._overtaking_now(t, psi, omega, est))
+            new = self._decide(est, self._overtaking_cues(t, psi, omega, est)[2])
             if closes_height_gap(est.sigma, new.sigma_ref):
                 was = sup.mode
                 sup.decline_redecision(k)
@@ -269,15 +274,6 @@ class AvoidancePipeline:
         """Algorithms 1-2 on the features and decision rates of ``est``."""
         return decide(est.sigma, est.gamma, est.decision_sigma_dot, est.decision_gamma_dot,
                       overtaking=overtaking, cfg=self.decision_cfg)
-
-    def _overtaking_now(self, t: float, psi: float, omega: float, est: FeatureEstimate) -> bool:
-        """The overtaking cue from the source the decision at k_d used, evaluated at ``t``; the k_d record is kept."""
-        kept = (self.overtaking_truth, self.overtaking_image, self.image_cue, self.overtaking_used,
-                self.overtaking_source)
-        used = self._overtaking_at_kd(t, psi, omega, est)
-        (self.overtaking_truth, self.overtaking_image, self.image_cue, self.overtaking_used,
-         self.overtaking_source) = kept
-        return used
 
     def control_step(self, k: int, t: float, z_dot: float, psi: float, omega: float) -> ControlRecord:
         """Run decision (once; guarded mode may re-decide), VPC and supervisor at step ``k``, time ``t`` (s).
