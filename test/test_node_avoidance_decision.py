@@ -132,7 +132,7 @@ def test_executable_starts_and_stops_on_sigint() -> None:
 def publish_velocity_ned(h: Harness, t: float, v: tuple[float, float, float]) -> None:
     msg = TwistStamped()
     msg.header.stamp = time_msg(t)
-    msg.header.frame_id = "ned"
+    msg.header.frame_id = topics.WORLD_FRAME
     msg.twist.linear.x, msg.twist.linear.y, msg.twist.linear.z = (float(c) for c in v)
     h.publisher(topics.VELOCITY, TwistStamped).publish(msg)
 

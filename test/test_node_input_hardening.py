@@ -28,7 +28,7 @@ from spiral_avoid.nodes.vpc_controller import VPCControllerNode
 SIGMA_REF, GAMMA_REF = math.pi / 2 - math.radians(35.0), 2.0
 
 
-def imu(t: float, *, frame: str = "base_link", yaw: float = 0.0) -> Imu:
+def imu(t: float, *, frame: str = topics.BODY_FRAME, yaw: float = 0.0) -> Imu:
     msg = Imu()
     msg.header.stamp = time_msg(t)
     msg.header.frame_id = frame
@@ -36,7 +36,7 @@ def imu(t: float, *, frame: str = "base_link", yaw: float = 0.0) -> Imu:
     return msg
 
 
-def bearing(t: float, *, frame: str = "camera") -> Vector3Stamped:
+def bearing(t: float, *, frame: str = topics.CAMERA_FRAME) -> Vector3Stamped:
     msg = Vector3Stamped()
     msg.header.stamp = time_msg(t)
     msg.header.frame_id = frame
@@ -44,7 +44,7 @@ def bearing(t: float, *, frame: str = "camera") -> Vector3Stamped:
     return msg
 
 
-def velocity(t: float, *, frame: str = "ned") -> TwistStamped:
+def velocity(t: float, *, frame: str = topics.WORLD_FRAME) -> TwistStamped:
     msg = TwistStamped()
     msg.header.stamp = time_msg(t)
     msg.header.frame_id = frame
@@ -64,7 +64,12 @@ def test_every_input_of_the_avoidance_nodes_has_a_frame_and_a_rate_limit() -> No
         nominal = 1.0 / topic.period_s if topic.period_s > 0.0 else 1.0
         assert topic.rate_limit_hz >= 2.0 * nominal, topic.name
         assert topic.rate_burst >= 5, topic.name
-    assert topics.ATTITUDE.frame_ids == ("base_link",) and topics.CAMERA_BEARING.frame_ids == ("camera",)
+    assert topics.ATTITUDE.frame_ids == ("base_link_frd",) and topics.CAMERA_BEARING.frame_ids == ("camera_frd",)
+    assert topics.VELOCITY.frame_ids == ("odom_ned",) and topics.VELOCITY.ros_frames == ("odom", "map")
+    assert topics.frame_kind(topics.ATTITUDE, "base_link") == "ros"  # REP-103 FLU: converted, not refused
+    assert topics.frame_kind(topics.CAMERA_BEARING, "cam0_optical_frame") == "ros"
+    assert topics.frame_kind(topics.CAMERA_BEARING, "_optical") is None
+    assert topics.frame_kind(topics.VELOCITY, "ned") is None  # the pre-REP-105 name: refused live
     assert topics.frame_ok(topics.VPC_OUTPUT, "fallback") and not topics.frame_ok(topics.VPC_OUTPUT, "vpc")
     assert topics.frame_ok(topics.CLOCK, "anything")  # no header, nothing to check
 
@@ -98,12 +103,12 @@ def test_feature_ingest_rejects_bearings_and_attitude_in_the_wrong_frame(harness
     feats = h.collect(topics.FEATURES, JointState)
     att_pub, bearing_pub = h.publisher(topics.ATTITUDE, Imu), h.publisher(topics.CAMERA_BEARING, Vector3Stamped)
     h.set_time(10.0, wait_for=[node])
-    att_pub.publish(imu(10.0, frame="ned"))  # an attitude in the world frame: not the contract's
+    att_pub.publish(imu(10.0, frame="odom_ned"))  # an attitude in the world frame: not the contract's
     assert h.spin_until(lambda: node.health.counters.get("rejected_attitude_frame") == 1)
     assert node.attitudes.latest is None  # never stored
     att_pub.publish(imu(10.0))
     assert h.spin_until(lambda: node.attitudes.latest is not None)
-    bearing_pub.publish(bearing(10.0, frame="base_link"))  # a body-frame vector on the camera topic
+    bearing_pub.publish(bearing(10.0, frame="base_link_frd"))  # a body-frame vector on the camera topic
     assert h.spin_until(lambda: node.health.counters.get("rejected_bearing_frame") == 1)
     h.spin_for(0.1)
     assert feats == [] and node.filter.restarts == 0 and "features_published" not in node.health.counters
@@ -162,19 +167,19 @@ def test_vpc_controller_uses_no_state_in_the_wrong_frame(harness: Harness) -> No
             h.spin_until(lambda: (node.timer.time_until_next_call() or 0) > 0, timeout_s=2.0)
         return t
 
-    t = run(5.0, 20, "map", "ned")  # attitude in the wrong frame
+    t = run(5.0, 20, "map", "odom_ned")  # attitude in the wrong frame
     h.spin_for(0.05)
     assert outputs == []
     assert node.health.counters.get("rejected_attitude_frame", 0) >= 15
     assert node.health.counters.get("dropped_stale_attitude", 0) >= 10
     last_ned = t  # the last velocity in the contract's frame
-    t = run(t + 0.025, 20, "base_link", "base_link")  # then velocity in the body frame: not NED
+    t = run(t + 0.025, 20, "base_link_frd", "base_link_frd")  # then velocity in the body frame: not NED
     h.spin_for(0.05)
     assert node.health.counters.get("rejected_velocity_frame", 0) >= 15
     assert all(stamp_s(m.header.stamp) <= last_ned + node.state_max_age_s + 1e-6 for m in outputs)
     assert node.health.counters.get("dropped_stale_velocity", 0) >= 10
     n = len(outputs)
-    run(t + 0.025, 20, "base_link", "ned")
+    run(t + 0.025, 20, "base_link_frd", "odom_ned")
     assert h.spin_until(lambda: len(outputs) >= n + 10)
 
 
@@ -233,7 +238,7 @@ deadline = time.monotonic() + 10.0
 while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
     time.sleep(0.01)
 msg = Imu()
-msg.header.frame_id, msg.orientation.w = "base_link", 1.0
+msg.header.frame_id, msg.orientation.w = "base_link_frd", 1.0
 print("started", flush=True)
 sent, start = 0, time.monotonic()
 while (now := time.monotonic()) < start + duration:

@@ -23,7 +23,7 @@ OUTPUTS: tuple[topics.Topic, ...] = (
 TRUTH: tuple[topics.Topic, ...] = (topics.TRUTH_OWN, topics.TRUTH_INTRUDER, topics.TRUTH_RANGE, topics.ENCOUNTER)
 """Ground truth and the encounter record (sim only); copied into replay bags for context."""
 
-BY_NAME: dict[str, topics.Topic] = {t.name: t for t in topics.ALL_TOPICS}
+BY_NAME: dict[str, topics.Topic] = {t.root_name: t for t in topics.ALL_TOPICS}
 
 
 def contract_qos(topic: topics.Topic) -> list[QosDict]:

@@ -60,8 +60,9 @@ def _panels(epsilon: float) -> list[tuple[str, Any]]:
     def pose(color: str) -> Any:
         return fl.BaseRendererPoseTopicSettings(visible=True, type="arrow", color=color, arrow_scale=(2.0, 0.4, 0.4))
 
-    tracks_3d = fl.ThreeDeePanel(title="Tracks (frame ned: x north, y east, z down)", config=fl.ThreeDeeConfig(
-        fixed_frame="ned", follow_tf="ned",
+    world = topics.WORLD_FRAME  # odom_ned, what the sim's truth poses carry
+    tracks_3d = fl.ThreeDeePanel(title=f"Tracks (frame {world}: x north, y east, z down)", config=fl.ThreeDeeConfig(
+        fixed_frame=world, follow_tf=world,
         topics={OWN: pose("#1f77b4"), INTRUDER: pose("#d62728")},
     ))
     tracks = fl.PlotPanel(title="Tracks: north, east, down (m, NED)", config=fl.PlotConfig(
