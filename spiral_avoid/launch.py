@@ -90,6 +90,17 @@ other launch is using the same state files. A ground station on ``--gcs-port`` m
 (pymavlink: ``mav.setup_signing(key, sign_outgoing=True)``); the outcome's ``signing`` gives each signed
 link's counters.
 
+Namespace (``--namespace /uav1``, checked like every argument: absolute, valid ROS name tokens): every
+node, the recorder and the monitor run under it (``-r __ns:=/uav1``; topics ``/uav1/camera/bearing``,
+...) on the graph's own sim clock (``-r /clock:=/uav1/clock``, which rclpy's TimeSource honours), the
+parameter file and the launcher's overrides are handed over with their node sections fully qualified
+(``/uav1/feature_ingest:``; rcl matches a bare ``feature_ingest:`` to ``/feature_ingest`` only), and
+``/diagnostics``, shared by every vehicle of the domain, is matched by fully qualified status names
+(:mod:`spiral_avoid.nodes.naming`). Two launchers in one ``--domain-id`` with different namespaces fly
+without cross-talk (each picks its own free UDP ports); the outcome's ``namespace`` and
+``encounter_received`` (what its own simulator published) show it. Without ``--namespace`` the names
+on the wire are the root-namespace ones, as before.
+
 Exit status: 0 when the encounter finished and every node exited cleanly (status 0) when asked,
 1 when a node died or hung (whether the flight went on, status ``degraded``, or not, ``node_died`` /
 ``node_hung``) or did not stop cleanly, 2 for bad arguments or parameters (nothing started), 3 on a
@@ -133,6 +144,7 @@ from spiral_avoid.core.local_params import (
     file_local_specs,
     local_spec,
 )
+from spiral_avoid.core.outcome import classify, is_collision
 from spiral_avoid.core.params import (
     SCHEMA,
     WILDCARD,
@@ -144,6 +156,7 @@ from spiral_avoid.core.params import (
     validate_value,
 )
 from spiral_avoid.mavlink.signing import config_from_params, load_secret_key
+from spiral_avoid.nodes.naming import check_namespace, clock_topic, ros_args, status_name
 from spiral_avoid.nodes.realtime import GRAPH_PRIORITIES
 from spiral_avoid.sim.closed_loop import FlightLog
 from spiral_avoid.sim.encounters import KINDS, Encounter, EncounterConfig, generate_encounter
@@ -166,7 +179,6 @@ RECORDER_DRAIN_S = 5.0
 """Wall time the launcher waits, once the sim finished, for the recorder to have the sim's data."""
 MONITOR = "spiral_avoid_launch_monitor"
 """Node name of the launcher's monitor (it reports on /diagnostics when the sim must wait for it)."""
-COLLISION_RADIUS_M = 0.25
 """Table I: a minimum range below this is a collision (the campaign's rule)."""
 SUPERVISOR = "resolution_supervisor"
 BRIDGE = "mavlink_bridge"
@@ -242,11 +254,13 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
         _LIBC.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
 
 
-def graph_topics() -> list[str]:
-    """The contract topics the graph's nodes publish (``/diagnostics`` aside): what a recording must not miss."""
+def graph_topics(namespace: str = "") -> list[str]:
+    """The contract topics the graph's nodes publish (``/diagnostics`` aside), fully qualified in ``namespace``
+    (the sim clock ``<ns>/clock``): what a recording must not miss."""
     from spiral_avoid.nodes import topics
 
-    return [t.name for t in topics.ALL_TOPICS if t.publisher in NODES]
+    return [clock_topic(namespace) if t is topics.CLOCK else t.resolved(namespace or "/")
+            for t in topics.ALL_TOPICS if t.publisher in NODES]
 
 
 # --- the graph's processes -----------------------------------------------------------------------
@@ -312,6 +326,9 @@ class GraphConfig:
     """MAVLink 2 signing key file for the simulator's links and the bridge; None = unsigned links."""
     signing_state_dir: Path | None = None
     """Directory of the links' signing timestamp files (None = :func:`default_signing_state_dir`)."""
+    namespace: str = ""
+    """ROS namespace of every node, the monitor and the recorder (``/uav1``; '' = none, the root): the
+    graph's topics are ``/uav1/...`` and its sim clock ``/uav1/clock`` (see :mod:`spiral_avoid.nodes.naming`)."""
 
     @property
     def signing_dir(self) -> Path:
@@ -374,12 +391,23 @@ def launch_overrides(cfg: GraphConfig, *, offboard_port: int, waited_for: Sequen
     return out
 
 
+def namespaced_sections(doc: Mapping[str, Any], namespace: str) -> dict[str, Any]:
+    """A ROS parameter file's sections for nodes in ``namespace``: ``feature_ingest`` -> ``/uav1/feature_ingest``
+    (rcl resolves a bare section name in the root namespace only); ``/**`` and other absolute keys unchanged."""
+    if not namespace:
+        return dict(doc)
+    return {(k if str(k).startswith("/") else f"{namespace}/{k}"): v for k, v in doc.items()}
+
+
 class Graph:
     """The six node processes of one run (and the recorder, when recording): start, watch, stop (no orphans)."""
 
     def __init__(self, cfg: GraphConfig) -> None:
         self.cfg = cfg
         self.params_file = cfg.params_file or params_dir() / "spiral_avoid.yaml"
+        self.params = load_params([self.params_file], local=file_local_specs())
+        """The parameters the nodes run with (the user's ``--params-file``, else the package's), loaded
+        once: the outcome's k_s and the plot use its T_s, never the package default."""
         self.log_dir = cfg.log_dir or Path(tempfile.mkdtemp(prefix="spiral_avoid_launch_"))
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.env = graph_env(cfg.domain_id)
@@ -401,26 +429,40 @@ class Graph:
         return [*names, MONITOR] if self.cfg.plot_path is not None else names
 
     def overrides(self) -> dict[str, Any]:
-        """The launcher's per-node parameters (written as a ROS params file)."""
-        return launch_overrides(self.cfg, offboard_port=self.offboard_port, waited_for=self.waited_for())
+        """The launcher's per-node parameters (written as a ROS params file, node sections fully
+        qualified under a namespace: rcl matches a bare ``feature_ingest:`` section to ``/feature_ingest`` only)."""
+        out = launch_overrides(self.cfg, offboard_port=self.offboard_port, waited_for=self.waited_for())
+        return namespaced_sections(out, self.cfg.namespace)
 
     def command(self, name: str) -> list[str]:
 
         if name == RECORDER:
             assert self.cfg.record_dir is not None
             return [sys.executable, "-m", "spiral_avoid.bags.recorder", "--out", str(self.cfg.record_dir), "--all",
-                    "--use-sim-time", "--wait-for-publishers", ",".join(graph_topics()),
-                    "--report-period", str(RECORDER_REPORT_PERIOD_S)]
-        cmd = [sys.executable, "-m", f"spiral_avoid.nodes.{name}", "--ros-args", "--params-file", str(self.params_file)]
+                    "--use-sim-time", "--wait-for-publishers", ",".join(graph_topics(self.cfg.namespace)),
+                    "--report-period", str(RECORDER_REPORT_PERIOD_S),
+                    *(["--ros-args", *ros_args(self.cfg.namespace)] if self.cfg.namespace else [])]
+        cmd = [sys.executable, "-m", f"spiral_avoid.nodes.{name}", "--ros-args", *ros_args(self.cfg.namespace),
+               "--params-file", str(self.node_params_file)]
         if name != SIM:
             cmd += ["-p", "use_sim_time:=true"]
         return [*cmd, "--params-file", str(self.overrides_file)]
+
+    @property
+    def node_params_file(self) -> Path:
+        """The parameter file the nodes get: the given one, or under a namespace its copy with the node
+        sections fully qualified (written by :meth:`start`)."""
+        return self.log_dir / "params_namespaced.yaml" if self.cfg.namespace else self.params_file
 
     def start(self) -> None:
         """Write the overrides and start every child (before any rclpy thread exists in this process)."""
         if self.cfg.signing_key is not None:
             self.cfg.signing_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
         self.overrides_file.write_text(yaml.safe_dump(self.overrides(), width=1_000_000, sort_keys=True))
+        if self.cfg.namespace:
+            doc = yaml.safe_load(self.params_file.read_text(encoding="utf-8")) or {}
+            self.node_params_file.write_text(yaml.safe_dump(namespaced_sections(doc, self.cfg.namespace),
+                                                            width=1_000_000, sort_keys=False))
         for name in self.names:
             log_path = self.log_dir / f"{name}.log"
             log_file = log_path.open("wb")
@@ -804,7 +846,7 @@ class Monitor:
     on ``/diagnostics`` (status named after the node) so that the simulator can wait for it.
     """
 
-    def __init__(self, *, node_name: str = MONITOR, collect_flight: bool = False) -> None:
+    def __init__(self, *, node_name: str = MONITOR, collect_flight: bool = False, namespace: str = "") -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
         from geometry_msgs.msg import PoseStamped
@@ -820,7 +862,10 @@ class Monitor:
 
         self.context = rclpy.Context()  # type: ignore[attr-defined]
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = Node(node_name, context=self.context, parameter_overrides=[Parameter("use_sim_time", value=True)])
+        # In the graph's namespace, on its sim clock (the remap applies to the TimeSource's /clock too).
+        self.namespace = namespace
+        self.node = Node(node_name, context=self.context, parameter_overrides=[Parameter("use_sim_time", value=True)],
+                         cli_args=["--ros-args", *ros_args(namespace)] if namespace else None)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.diagnostics: dict[str, dict[str, str]] = {}
@@ -871,6 +916,8 @@ class Monitor:
                                       topics.stream_qos(topics.TRUTH_OWN, depth=50))
         for msg_type, topic, cb in callbacks:
             qos = topics.qos_for(topic) if topic.latched or not collect_flight else topics.stream_qos(topic, depth=200)
+            if topic is topics.DIAGNOSTICS:  # deep: every vehicle of the domain reports on it, any publisher matches
+                qos = topics.subscription_qos(topic, depth=200)
             sub = self.node.create_subscription(msg_type, topic.name, cb, qos)
             if collect_flight and topic in (topics.J_PSI, topics.MODE, topics.TRUTH_RANGE):
                 self._flight_subs.append(sub)
@@ -896,9 +943,20 @@ class Monitor:
             values = {str(kv.key): str(kv.value) for kv in st.values}
             values["_level"] = str(int.from_bytes(st.level, "little") if isinstance(st.level, bytes) else st.level)
             values["_message"] = str(st.message)
-            name = str(st.name).lstrip("/")
+            name = self.local_name(str(st.name))
+            if name is None:
+                continue  # another namespace's node: /diagnostics is shared by every vehicle of the domain
             self.diagnostics[name] = values
             self.diag_wall[name] = time.monotonic()
+
+    def local_name(self, status: str) -> str | None:
+        """The node name of a ``/diagnostics`` status of this graph's namespace (``uav1/quadrotor_sim`` ->
+        ``quadrotor_sim`` under ``/uav1``), None for a status of another namespace."""
+        status = status.lstrip("/")
+        prefix = status_name(self.namespace, "")
+        if not prefix:
+            return status
+        return status[len(prefix):] if status.startswith(prefix) and "/" not in status[len(prefix):] else None
 
     def _on_mode(self, msg: Any, info: Any) -> None:
         self.callbacks += 1
@@ -966,8 +1024,8 @@ class Monitor:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
         assert self.flight is not None
-        st = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.node.get_name(), hardware_id="spiral_avoid",
-                              message="launcher monitor")
+        st = DiagnosticStatus(level=DiagnosticStatus.OK, name=status_name(self.namespace, self.node.get_name()),
+                              hardware_id="spiral_avoid", message="launcher monitor")
         st.values = [KeyValue(key="poses", value=str(len(self.flight.own)))]
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.node.get_clock().now().to_msg()
@@ -991,22 +1049,24 @@ class Monitor:
         rclpy.try_shutdown(context=self.context)  # type: ignore[attr-defined]
 
 
-def sim_data_counts() -> list[tuple[str, str]]:
-    """The sim's data topics and the key of its ``/diagnostics`` status counting what it published on each."""
+def sim_data_counts(namespace: str = "") -> list[tuple[str, str]]:
+    """The sim's data topics (fully qualified in ``namespace``, as the recorder names them) and the key of
+    its ``/diagnostics`` status counting what it published on each."""
     from spiral_avoid.nodes import topics
 
     per_instant = (topics.TRUTH_OWN, topics.TRUTH_INTRUDER, topics.TRUTH_RANGE)
-    return [(t.name, "instants") for t in per_instant] + [(topics.CAMERA_BEARING.name, "frames"),
-                                                          (topics.CAMERA_ANGULAR_SIZE.name, "sizes")]
+    ns = namespace or "/"
+    return [(t.resolved(ns), "instants") for t in per_instant] + [
+        (topics.CAMERA_BEARING.resolved(ns), "frames"), (topics.CAMERA_ANGULAR_SIZE.resolved(ns), "sizes")]
 
 
-def recording_behind(sim: Mapping[str, str], recorder: Mapping[str, str]) -> list[str]:
+def recording_behind(sim: Mapping[str, str], recorder: Mapping[str, str], namespace: str = "") -> list[str]:
     """Sim topics of which the recorder's report (``count:<topic>``) has fewer messages than the sim's
     report says it published (:func:`sim_data_counts`); every one when either report is missing."""
     from spiral_avoid.bags.recorder import COUNT_KEY
 
     behind = []
-    for topic, key in sim_data_counts():
+    for topic, key in sim_data_counts(namespace):
         published, written = sim.get(key, ""), recorder.get(COUNT_KEY + topic, "0")
         if not (published.isdigit() and written.isdigit() and int(written) >= int(published)):
             behind.append(topic)
@@ -1018,7 +1078,7 @@ def wait_for_recording(mon: Monitor, timeout_s: float, stop: Callable[[], bool] 
     of wall time, or until ``stop()``); returns the topics still behind (see :func:`recording_behind`)."""
     deadline = time.monotonic() + timeout_s
     while True:
-        behind = recording_behind(mon.sim(), mon.diagnostics.get(RECORDER, {}))
+        behind = recording_behind(mon.sim(), mon.diagnostics.get(RECORDER, {}), getattr(mon, "namespace", ""))
         if not behind or time.monotonic() >= deadline or stop():
             return behind
         mon.spin(0.05)
@@ -1084,14 +1144,16 @@ def outcome_record(
     ``min_j_psi``, ``nodes_exit_codes`` (the recorder's too when recording), ``nodes_scheduling``
     (each node's ``scheduling`` report, e.g. its SCHED_FIFO priority), ``loop_timing`` (the 40 Hz
     loops' own jitter reports, :data:`LOOP_KEYS`, over each node's life), ``encounter`` (the
-    record), ``bag`` and ``replay_command`` (null unless recording; ``recorder_summary``: the
+    record; ``encounter_received``: the one the simulator published, as the monitor received it),
+    ``bag`` and ``replay_command`` (null unless recording; ``recorder_summary``: the
     recorder's last line; ``recording_complete``: the recorder had written every message the sim
     published before the graph was stopped, null unless recording a run that finished), ``plot``
     (``path``, ``samples``, ``k_d``, ``k_s`` indices; null unless plotting), ``node_failures`` (one
     :class:`NodeFailure` each: ``node``, ``kind`` died | hung, ``how``, ``wall_s``, ``sim_time_s``,
     ``encounter_time_s``, ``exit_code``, ``signal``, ``recovered_wall_s``, ``took_over``, ``detected_s``,
     ``regular_since_s``, ``last_output_s``, ``altitude_loss_m``),
-    ``stop_on_node_failure``, the sim's counters and the plumbing. ``status``: finished | degraded (finished
+    ``stop_on_node_failure``, the sim's counters and the plumbing (``domain_id``, ``namespace``: the
+    graph's ROS namespace, null for none, ``offboard_port``, ...). ``status``: finished | degraded (finished
     with node failures) | node_died | node_hung | sim_failed | startup_timeout | timeout | interrupted |
     unclean_exit.
     """
@@ -1100,20 +1162,15 @@ def outcome_record(
     start = _float(sim, "encounter_start_s")
     min_range = _float(sim, "min_range_m")
     t_min = _float(sim, "t_min_range_s")
-    period = float(load_params()["resolution_supervisor"]["control_period_s"])
+    period = float(graph.params["resolution_supervisor"]["control_period_s"])
     k_d_stamp = mon.reference_stamp
     k_s_stamp = k_s_stamp_of(mon, period)
 
     def rel(t: float | None) -> float | None:
         return None if t is None or start is None else round(t - start, 9)
 
-    collision = min_range is not None and min_range < COLLISION_RADIUS_M
-    if min_range is None:
-        outcome = "unknown"
-    elif collision:
-        outcome = "collision"
-    else:
-        outcome = "successful" if k_s_stamp is not None else "unsuccessful"
+    collision = is_collision(min_range)
+    outcome = "unknown" if min_range is None else classify(min_range, k_s_stamp is not None)
     return {
         "status": status,
         "outcome": outcome,
@@ -1137,6 +1194,7 @@ def outcome_record(
         "recording_complete": None if graph.recording_behind is None else not graph.recording_behind,
         "plot": None if plot is None else dict(plot),
         "encounter": cfg.encounter.to_dict(),
+        "encounter_received": received_encounter(mon),
         "duration_s": cfg.fly_s,
         "rate": cfg.rate,
         "sim": {
@@ -1167,11 +1225,23 @@ def outcome_record(
             if "loop_intervals" in (d := mon.diagnostics.get(n, {}))
         },
         "domain_id": cfg.domain_id,
+        "namespace": cfg.namespace or None,
         "offboard_port": graph.offboard_port,
         "gcs_port": cfg.gcs_port or None,
         "log_dir": str(graph.log_dir),
         "wall_s": round(wall_s, 3),
     }
+
+
+def received_encounter(mon: Monitor) -> dict[str, Any] | None:
+    """The encounter record the monitor received on the graph's ``sim/encounter`` (the simulator's own
+    account of what it flew: equal to ``encounter`` unless another graph's simulator cross-talked), or None."""
+    if mon.encounter_json is None:
+        return None
+    try:
+        return Encounter.from_json(mon.encounter_json).to_dict()
+    except (SpiralAvoidError, ValueError, KeyError, TypeError):
+        return {"unreadable": mon.encounter_json[:200]}
 
 
 def signing_report(mon: Monitor, cfg: GraphConfig) -> dict[str, Any] | None:
@@ -1246,8 +1316,7 @@ def write_plot(mon: Monitor, graph: Graph) -> dict[str, Any]:
     """Build the FlightLog of the run from the monitor's series and draw it (``--plot``); returns its summary."""
     cfg = graph.cfg
     assert cfg.plot_path is not None
-    params = load_params()
-    dt = float(params["resolution_supervisor"]["control_period_s"])
+    dt = float(graph.params["resolution_supervisor"]["control_period_s"])
     sim = mon.sim()
     start = _float(sim, "encounter_start_s")
     if mon.flight is None or start is None:
@@ -1273,7 +1342,7 @@ def write_plot(mon: Monitor, graph: Graph) -> dict[str, Any]:
     branch = (mon.decision or {}).get("branch", "no decision")
     title = (f"graph: {enc.kind} encounter seed {enc.seed} at rate {cfg.rate:g}: {branch}; "
              f"r_min = {log.min_range_m:.3f} m")
-    plot_flight(log, cfg.plot_path, title=title, epsilon=float(params["resolution_supervisor"]["epsilon"]))
+    plot_flight(log, cfg.plot_path, title=title, epsilon=float(graph.params["resolution_supervisor"]["epsilon"]))
     return {**summary, "path": str(cfg.plot_path)}
 
 
@@ -1318,14 +1387,17 @@ def run_graph(
         os.environ.pop("ROS_LOCALHOST_ONLY", None)
         graph.start()
         print(
-            f"spiral-avoid-launch: domain {cfg.domain_id}, MAVLink offboard udp:{graph.offboard_port}"
+            f"spiral-avoid-launch: domain {cfg.domain_id}"
+            + (f", namespace {cfg.namespace}" if cfg.namespace else "")
+            + f", MAVLink offboard udp:{graph.offboard_port}"
             + (f", GCS udpin:127.0.0.1:{cfg.gcs_port}" if cfg.gcs_port else "")
             + (f", MAVLink 2 signing on (timestamps in {cfg.signing_dir})" if cfg.signing_key is not None else "")
             + f", logs {graph.log_dir}",
             file=sys.stderr,
         )
         print("  started " + ", ".join(f"{n} (pid {p})" for n, p in graph.pids().items()), file=sys.stderr, flush=True)
-        mon = monitor_factory() if monitor_factory is not None else Monitor(collect_flight=cfg.plot_path is not None)
+        mon = monitor_factory() if monitor_factory is not None else Monitor(collect_flight=cfg.plot_path is not None,
+                                                                            namespace=cfg.namespace)
         budget = timeout_s if timeout_s is not None else cfg.startup_timeout_s + 3.0 * cfg.fly_s / cfg.rate + 60.0
         next_status = 0.0
         while True:
@@ -1467,6 +1539,10 @@ def check_args(args: argparse.Namespace) -> None:
         raise LaunchArgumentError(f"--timeout must be a finite number of seconds > 0 (got {args.timeout!r})")
     if args.domain_id is not None and not 0 <= args.domain_id <= 101:
         raise LaunchArgumentError("--domain-id must lie in 0..101 (DDS port range)")
+    try:
+        check_namespace(args.namespace)
+    except ValueError as exc:
+        raise LaunchArgumentError(f"--namespace {exc}") from exc
     if args.record is not None and args.record.exists():
         raise LaunchArgumentError(f"--record {args.record}: already exists (the bag directory must be new)")
     if getattr(args, "foxglove", None) is not None:
@@ -1650,6 +1726,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--domain-id", type=int, default=None,
         help="ROS_DOMAIN_ID of the graph (0..101; default: a free one, locked for the run)",
     )
+    ap.add_argument(
+        "--namespace", default="", metavar="NS",
+        help="ROS namespace of the whole graph (e.g. /uav1: topics /uav1/..., sim clock /uav1/clock), so that "
+        "several launchers fly in one domain without cross-talk (default: none, the root namespace)",
+    )
     ap.add_argument("--params-file", type=Path, default=None, help="ROS parameter file (default: the package's)")
     ap.add_argument("--log-dir", type=Path, default=None, help="where the node logs go (default: a new temp dir)")
     ap.add_argument("--startup-timeout", type=float, default=90.0, help="wall s for the graph to come up (default 90)")
@@ -1730,6 +1811,7 @@ def config_from_args(args: argparse.Namespace) -> GraphConfig:
         stop_on_node_failure=bool(args.stop_on_node_failure),
         signing_key=args.signing_key,
         signing_state_dir=args.signing_state_dir,
+        namespace=check_namespace(args.namespace),
     )
     check_graph_config(cfg)
     return cfg

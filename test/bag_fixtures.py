@@ -264,7 +264,7 @@ class InputPublisher:
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(node_name, context=self.context)
         self.pubs = {
-            t.name: self.node.create_publisher(msg_class(t.type_name), t.name, topics.qos_for(t))
+            t.root_name: self.node.create_publisher(msg_class(t.type_name), t.name, topics.qos_for(t))
             for t in (topics.CAMERA_BEARING, topics.ATTITUDE, topics.VELOCITY, topics.ENCOUNTER)
         }
 

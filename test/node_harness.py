@@ -166,7 +166,7 @@ class Harness:
         """ATTITUDE (Imu): orientation of body FRD w.r.t. NED from ZYX Euler angles (rad), stamp ``t``."""
         msg = Imu()
         msg.header.stamp = time_msg(t)
-        msg.header.frame_id = "base_link"
+        msg.header.frame_id = topics.BODY_FRAME
         q = quaternion_from_euler(roll, pitch, yaw)
         msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w = q
         msg.angular_velocity.z = yaw_rate
@@ -176,7 +176,7 @@ class Harness:
         """VELOCITY (TwistStamped, NED), stamp ``t``."""
         msg = TwistStamped()
         msg.header.stamp = time_msg(t)
-        msg.header.frame_id = "ned"
+        msg.header.frame_id = topics.WORLD_FRAME
         msg.twist.linear.x = 0.1
         msg.twist.linear.z = z_dot
         self.publisher(topics.VELOCITY, TwistStamped).publish(msg)
@@ -185,7 +185,7 @@ class Harness:
         """CAMERA_BEARING (Vector3Stamped in the camera frame), stamp ``t``."""
         msg = Vector3Stamped()
         msg.header.stamp = time_msg(t)
-        msg.header.frame_id = "camera"
+        msg.header.frame_id = topics.CAMERA_FRAME
         msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in p)
         self.publisher(topics.CAMERA_BEARING, Vector3Stamped).publish(msg)
 

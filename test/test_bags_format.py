@@ -63,16 +63,16 @@ def test_flight_bag_layout(flight: tuple[Path, Any]) -> None:
     by_name = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
     for t in (topics.CAMERA_BEARING, topics.ATTITUDE, topics.VELOCITY, topics.SETPOINT, topics.DECISION,
               topics.REFERENCE, topics.MODE, topics.ENCOUNTER, topics.TRUTH_RANGE, topics.CLOCK):
-        tm = by_name[t.name]["topic_metadata"]
+        tm = by_name[t.root_name]["topic_metadata"]
         assert tm["type"] == t.type_name and tm["serialization_format"] == "cdr"
         assert tm["type_description_hash"] == type_hash(t.type_name)
         qos = tm["offered_qos_profiles"][0]
         assert qos["durability"] == ("transient_local" if t.latched else "volatile")
-        assert by_name[t.name]["message_count"] == bag.topics[t.name].count > 0
+        assert by_name[t.root_name]["message_count"] == bag.topics[t.root_name].count > 0
     enc = bag.custom_data["encounter.json"]
     assert '"seed": 107' in enc and bag.custom_data["encounter.kind"] == "collision"
     # log time = header stamp (sim time) for every stamped message
-    for m in bag.on(topics.ATTITUDE.name)[:50]:
+    for m in bag.on(topics.ATTITUDE.root_name)[:50]:
         st = bag.decode(m).header.stamp
         assert m.log_time_ns == st.sec * 1_000_000_000 + st.nanosec
 
@@ -86,8 +86,8 @@ def test_rosbags_reads_every_message(flight: tuple[Path, Any]) -> None:
         for conn, _, raw in reader.messages():
             msg: Any = reader.deserialize(raw, conn.msgtype)
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
-            if conn.topic == topics.ATTITUDE.name and counts[conn.topic] == 100:
-                ours = bag.decode(bag.on(topics.ATTITUDE.name)[99])
+            if conn.topic == topics.ATTITUDE.root_name and counts[conn.topic] == 100:
+                ours = bag.decode(bag.on(topics.ATTITUDE.root_name)[99])
                 assert (msg.orientation.x, msg.orientation.w) == (ours.orientation.x, ours.orientation.w)
                 assert msg.header.stamp.sec == ours.header.stamp.sec
     assert counts == bag.counts()
@@ -112,7 +112,7 @@ def test_mcap_ros2_decodes_every_message(flight: tuple[Path, Any]) -> None:
         decision = None
         for _, channel, _, decoded in reader.iter_decoded_messages():
             n += 1
-            if channel.topic == topics.DECISION.name:
+            if channel.topic == topics.DECISION.root_name:
                 decision = decoded
         assert n == len(bag.messages)
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}

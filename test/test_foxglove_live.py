@@ -72,7 +72,7 @@ def test_client_receives_range_j_psi_mode_and_pose_from_real_publishers() -> Non
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(pub_node)
     pubs = {
-        t.name: pub_node.create_publisher(cls, t.name, topics.qos_for(t))
+        t.root_name: pub_node.create_publisher(cls, t.root_name, topics.qos_for(t))
         for t, cls in ((topics.TRUTH_RANGE, Float64), (topics.J_PSI, Float64), (topics.MODE, String),
                        (topics.TRUTH_OWN, PoseStamped))
     }
@@ -90,14 +90,14 @@ def test_client_receives_range_j_psi_mode_and_pose_from_real_publishers() -> Non
             assert info["name"] == "spiral_avoid"
             adv = _recv_json(ws, "advertise", deadline)
             channels = {c["topic"]: c for c in adv["channels"]}
-            assert set(channels) == {t.name for t in LIVE_TOPICS}
+            assert set(channels) == {t.root_name for t in LIVE_TOPICS}
             for t in LIVE_TOPICS:
-                c = channels[t.name]
+                c = channels[t.root_name]
                 assert (c["encoding"], c["schemaEncoding"], c["schemaName"]) == ("cdr", "ros2msg", t.type_name)
             # Complete definitions: PoseStamped carries its dependencies, rosbag2-style.
-            assert "MSG: geometry_msgs/Point" in channels[topics.TRUTH_OWN.name]["schema"]
-            want = {topics.TRUTH_RANGE.name: Float64, topics.J_PSI.name: Float64, topics.MODE.name: String,
-                    topics.TRUTH_OWN.name: PoseStamped}
+            assert "MSG: geometry_msgs/Point" in channels[topics.TRUTH_OWN.root_name]["schema"]
+            want = {topics.TRUTH_RANGE.root_name: Float64, topics.J_PSI.root_name: Float64,
+                    topics.MODE.root_name: String, topics.TRUTH_OWN.root_name: PoseStamped}
             sub_topic = {i: name for i, name in enumerate(want, start=1)}
             ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                 {"id": i, "channelId": channels[name]["id"]} for i, name in sub_topic.items()
@@ -107,15 +107,15 @@ def test_client_receives_range_j_psi_mode_and_pose_from_real_publishers() -> Non
             k = 0
             while len(got) < len(want) and time.monotonic() < deadline:
                 k += 1
-                pubs[topics.TRUTH_RANGE.name].publish(Float64(data=42.5))
-                pubs[topics.J_PSI.name].publish(Float64(data=0.125))
-                pubs[topics.MODE.name].publish(String(data="avoiding"))
+                pubs[topics.TRUTH_RANGE.root_name].publish(Float64(data=42.5))
+                pubs[topics.J_PSI.root_name].publish(Float64(data=0.125))
+                pubs[topics.MODE.root_name].publish(String(data="avoiding"))
                 pose = PoseStamped()
-                pose.header.frame_id = "ned"
+                pose.header.frame_id = "odom_ned"
                 pose.pose.position.x = 3.0
                 pose.pose.position.z = -20.0
                 pose.pose.orientation.w = 1.0
-                pubs[topics.TRUTH_OWN.name].publish(pose)
+                pubs[topics.TRUTH_OWN.root_name].publish(pose)
                 executor.spin_once(timeout_sec=0.0)
                 end = time.monotonic() + 0.1
                 while time.monotonic() < end:
@@ -133,7 +133,7 @@ def test_client_receives_range_j_psi_mode_and_pose_from_real_publishers() -> Non
         with connect(live.url, subprotocols=[SUBPROTOCOL], open_timeout=5.0) as ws:  # type: ignore[list-item]
             deadline = time.monotonic() + 5.0
             adv = _recv_json(ws, "advertise", deadline)
-            mode_id = next(c["id"] for c in adv["channels"] if c["topic"] == topics.MODE.name)
+            mode_id = next(c["id"] for c in adv["channels"] if c["topic"] == topics.MODE.root_name)
             ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": mode_id}]}))
             late: Any = None
             while late is None and time.monotonic() < deadline:
@@ -143,14 +143,14 @@ def test_client_receives_range_j_psi_mode_and_pose_from_real_publishers() -> Non
                         assert struct.unpack_from("<I", frame, 1)[0] == 7
                         late = deserialize_message(frame[13:], String)
             assert late is not None and late.data == "avoiding", late
-        assert got[topics.TRUTH_RANGE.name].data == pytest.approx(42.5)
-        assert got[topics.J_PSI.name].data == pytest.approx(0.125)
-        assert got[topics.MODE.name].data == "avoiding"
-        own = got[topics.TRUTH_OWN.name]
-        assert own.header.frame_id == "ned" and own.pose.position.z == pytest.approx(-20.0)
+        assert got[topics.TRUTH_RANGE.root_name].data == pytest.approx(42.5)
+        assert got[topics.J_PSI.root_name].data == pytest.approx(0.125)
+        assert got[topics.MODE.root_name].data == "avoiding"
+        own = got[topics.TRUTH_OWN.root_name]
+        assert own.header.frame_id == "odom_ned" and own.pose.position.z == pytest.approx(-20.0)
         rep = live.report()
         assert rep["port"] == live.port and rep["errors"] == []
-        assert rep["messages"][topics.TRUTH_RANGE.name] >= 1
+        assert rep["messages"][topics.TRUTH_RANGE.root_name] >= 1
     finally:
         live.close()
         executor.shutdown(timeout_sec=1.0)
@@ -195,13 +195,15 @@ def test_port_in_use_is_one_line_exit_2_before_start(capsys: pytest.CaptureFixtu
 
 
 def test_launcher_foxglove_serves_the_flight_to_a_websocket_client(tmp_path: Path) -> None:
-    """``spiral-avoid-launch --foxglove 0``: the real launcher and graph (a short flight, ~15 s wall)."""
+    """``spiral-avoid-launch --foxglove 0``: the real launcher and graph (a short flight, ~15 s wall). Rate 1:
+    J_psi* exists only while avoiding (k_d 1.1 s to k_s 2.2 s), and the bridge's subscriptions need a moment
+    after the client's; at rate 2 that window was 0.55 s of wall time and was missed now and then."""
     env = dict(os.environ)
     env.pop("ROS_DOMAIN_ID", None)  # the launcher claims a free domain of its own (spiral_avoid.domain_lock)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *[p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]])
     proc = subprocess.Popen(
-        [sys.executable, "-m", "spiral_avoid.launch", "--seed", "150", "--rate", "2",
-         "--duration", "6", "--foxglove", "0", "--json", "--quiet", "--log-dir", str(tmp_path)],
+        [sys.executable, "-m", "spiral_avoid.launch", "--seed", "150", "--rate", "1",
+         "--duration", "4", "--foxglove", "0", "--json", "--quiet", "--log-dir", str(tmp_path)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
     )
     err: list[str] = []
@@ -217,21 +219,21 @@ def test_launcher_foxglove_serves_the_flight_to_a_websocket_client(tmp_path: Pat
                     port = int(m.group(1))
             time.sleep(0.02)
         assert port, "".join(err)
-        want = {topics.TRUTH_RANGE.name: Float64, topics.J_PSI.name: Float64, topics.MODE.name: String,
-                topics.TRUTH_OWN.name: PoseStamped, topics.DECISION.name: DiagnosticStatus}
+        want = {topics.TRUTH_RANGE.root_name: Float64, topics.J_PSI.root_name: Float64, topics.MODE.root_name: String,
+                topics.TRUTH_OWN.root_name: PoseStamped, topics.DECISION.root_name: DiagnosticStatus}
         got: dict[str, list[Any]] = {name: [] for name in want}
         with connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL],  # type: ignore[list-item]
                      open_timeout=10.0) as ws:
             adv = _recv_json(ws, "advertise", time.monotonic() + 10.0)
             channels = {c["topic"]: c["id"] for c in adv["channels"]}
-            assert set(channels) == {t.name for t in LIVE_TOPICS}
+            assert set(channels) == {t.root_name for t in LIVE_TOPICS}
             sub_topic = {i: name for i, name in enumerate(want, start=1)}
             ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                 {"id": i, "channelId": channels[name]} for i, name in sub_topic.items()
             ]}))
             deadline = time.monotonic() + 90.0
             def complete() -> bool:  # J_psi* and the decision come with "avoiding": wait for all three
-                return all(got.values()) and any(m.data == "avoiding" for m in got[topics.MODE.name])
+                return all(got.values()) and any(m.data == "avoiding" for m in got[topics.MODE.root_name])
 
             while time.monotonic() < deadline and not complete():
                 try:
@@ -251,20 +253,20 @@ def test_launcher_foxglove_serves_the_flight_to_a_websocket_client(tmp_path: Pat
             proc.kill()
             proc.wait()
     assert all(got.values()), ({k: len(v) for k, v in got.items()}, "".join(err)[-3000:])
-    ranges = [m.data for m in got[topics.TRUTH_RANGE.name]]
+    ranges = [m.data for m in got[topics.TRUTH_RANGE.root_name]]
     assert all(math.isfinite(r) and 0.0 < r < 1000.0 for r in ranges)
-    assert all(math.isfinite(m.data) and m.data >= 0.0 for m in got[topics.J_PSI.name])
-    modes = {m.data for m in got[topics.MODE.name]}
+    assert all(math.isfinite(m.data) and m.data >= 0.0 for m in got[topics.J_PSI.root_name])
+    modes = {m.data for m in got[topics.MODE.root_name]}
     assert "avoiding" in modes and modes <= {"regular", "avoiding", "resolved"}, modes
-    assert all(m.header.frame_id == "ned" for m in got[topics.TRUTH_OWN.name])
+    assert all(m.header.frame_id == "odom_ned" for m in got[topics.TRUTH_OWN.root_name])
     rec = json.loads(out.strip().splitlines()[-1])
     assert proc.returncode == 0 and rec["status"] == "finished", "".join(err)[-3000:]
     # The decision the client saw is the one the launcher reports.
-    decision = {kv.key: kv.value for kv in got[topics.DECISION.name][-1].values}
+    decision = {kv.key: kv.value for kv in got[topics.DECISION.root_name][-1].values}
     assert decision["branch"] == str(rec["decision"]["branch"]), (decision, rec["decision"])
     fox = rec["foxglove"]
     assert (fox["url"], fox["port"], fox["errors"]) == (f"ws://127.0.0.1:{port}", port, [])
-    assert fox["messages"][topics.TRUTH_RANGE.name] >= len(ranges)
+    assert fox["messages"][topics.TRUTH_RANGE.root_name] >= len(ranges)
 
 
 def test_the_shipped_layout_is_current_and_reads_only_topics_served_live_and_recorded() -> None:
@@ -273,9 +275,9 @@ def test_the_shipped_layout_is_current_and_reads_only_topics_served_live_and_rec
     layout = json.loads(shipped)
     used = layout_topics(layout)
     # What the brief asks the layout to show: tracks, range, J_psi*, mode, decision.
-    assert {topics.TRUTH_OWN.name, topics.TRUTH_INTRUDER.name, topics.TRUTH_RANGE.name, topics.J_PSI.name,
-            topics.MODE.name, topics.DECISION.name} <= used
-    live = {t.name for t in LIVE_TOPICS}
+    assert {topics.TRUTH_OWN.root_name, topics.TRUTH_INTRUDER.root_name, topics.TRUTH_RANGE.root_name,
+            topics.J_PSI.root_name, topics.MODE.root_name, topics.DECISION.root_name} <= used
+    live = {t.root_name for t in LIVE_TOPICS}
     recorded = set(launch.graph_topics())  # what --record records
     assert used <= live and used <= recorded, (used - live, used - recorded)
     # Every panel of the mosaic has a config, and the J_psi* plot's epsilon is the supervisor's.
@@ -283,7 +285,7 @@ def test_the_shipped_layout_is_current_and_reads_only_topics_served_live_and_rec
     assert ids == set(layout["configById"])
     (script,) = layout["userNodes"].values()
     assert f"epsilon: {default_epsilon()!r}" in script["sourceCode"]
-    assert f'inputs = ["{topics.J_PSI.name}"]' in script["sourceCode"]
+    assert f'inputs = ["{topics.J_PSI.root_name}"]' in script["sourceCode"]
     assert f"{EPSILON_TOPIC}.epsilon" in json.dumps(layout["configById"]["Plot!jpsi"])
 
 
@@ -295,11 +297,11 @@ def test_a_failing_forward_is_logged_once_and_never_raised() -> None:
     with FoxgloveLive(0, log=log) as live:
         for _ in range(3):
             live.forward("/not/served", b"\x00\x01\x00\x00")  # no such channel: KeyError inside
-        live.forward(topics.TRUTH_RANGE.name, b"\x00\x01\x00\x00" + struct.pack("<d", 1.0))
+        live.forward(topics.TRUTH_RANGE.root_name, b"\x00\x01\x00\x00" + struct.pack("<d", 1.0))
         rep = live.report()
     assert len(log.getvalue().splitlines()) == 1 and "/not/served" in log.getvalue()
     assert "the flight goes on" in log.getvalue()
-    assert len(rep["errors"]) == 1 and rep["messages"][topics.TRUTH_RANGE.name] == 1
+    assert len(rep["errors"]) == 1 and rep["messages"][topics.TRUTH_RANGE.root_name] == 1
 
 
 def test_foxglove_without_a_port_means_8765_and_other_flags_still_parse() -> None:

@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -152,9 +153,9 @@ def test_the_sim_data_counts_name_the_contracts_topics() -> None:
     from spiral_avoid.nodes import topics
 
     names = {t for t, _ in launch.sim_data_counts()}
-    assert names == {topics.TRUTH_OWN.name, topics.TRUTH_INTRUDER.name, topics.TRUTH_RANGE.name,
-                     topics.CAMERA_BEARING.name, topics.CAMERA_ANGULAR_SIZE.name}
-    assert {t.publisher for t in topics.ALL_TOPICS if t.name in names} == {"quadrotor_sim"}
+    assert names == {topics.TRUTH_OWN.root_name, topics.TRUTH_INTRUDER.root_name, topics.TRUTH_RANGE.root_name,
+                     topics.CAMERA_BEARING.root_name, topics.CAMERA_ANGULAR_SIZE.root_name}
+    assert {t.publisher for t in topics.ALL_TOPICS if t.root_name in names} == {"quadrotor_sim"}
 
 
 # --- node failures (fail-operational) ----------------------------------------------------------
@@ -280,3 +281,40 @@ def test_the_launchers_overrides_make_the_supervisor_watch_the_avoidance_nodes_h
     assert launch.SUPERVISOR_HEARTBEAT_TIMEOUT_S + 0.05 <= 0.5
     assert launch.SUPERVISOR_HEARTBEAT_TIMEOUT_S >= 3 * launch.HEARTBEAT_PERIOD_S
     assert ov["avoidance_decision"]["ros__parameters"]["overtaking"] is True  # merged, not replaced
+
+
+def test_k_s_and_the_plot_follow_the_users_control_period(tmp_path: Path) -> None:
+    """The outcome's k_s (the supervisor's step index times T_s) and the plot's time axis use the T_s of
+    the ``--params-file`` the nodes ran with, not the package's default."""
+    import yaml
+
+    from spiral_avoid.core.params import params_dir
+    from spiral_avoid.sim.encounters import generate_encounter
+
+    doc = yaml.safe_load((params_dir() / "spiral_avoid.yaml").read_text(encoding="utf-8"))
+    doc["/**"]["ros__parameters"]["control_period_s"] = 0.05
+    doc["/**"]["ros__parameters"]["image_period_s"] = 0.1
+    user = tmp_path / "user.yaml"
+    user.write_text(yaml.safe_dump(doc), encoding="utf-8")
+    enc = generate_encounter("collision", 1)
+    graph = launch.Graph(launch.GraphConfig(encounter=enc, domain_id=7, params_file=user, log_dir=tmp_path / "logs",
+                                            plot_path=tmp_path / "f.png"))
+    assert float(graph.params["resolution_supervisor"]["control_period_s"]) == 0.05
+    mon = types.SimpleNamespace(
+        sim=lambda: {"encounter_start_s": "1.0", "min_range_m": "0.9", "t_min_range_s": "2.0"},
+        reference_stamp=2.0, diagnostics={"resolution_supervisor": {"k_s": "80"}}, mode_sim_t={},
+        decision=None, min_j_psi=math.inf, encounter_json=None,
+    )
+    rec = launch.outcome_record(mon, graph, status="finished", exit_codes={}, wall_s=1.0)  # type: ignore[arg-type]
+    assert rec["k_s_stamp_s"] == pytest.approx(80 * 0.05) and rec["k_s_s"] == pytest.approx(80 * 0.05 - 1.0)
+    assert rec["outcome"] == "successful"
+    s = FlightSeries()
+    for k in range(20, 60):  # the encounter starts at sim time 1.0 s = 20 periods of 0.05 s
+        s.clock.append((WALL0 + k * 50_000_000, k * 50_000_000))
+        s.own[k * 50_000_000] = (0.0, 0.0, -10.0)
+        s.intruder[k * 50_000_000] = (3.0, 0.0, -10.0)
+    mon.flight = s
+    mon.sim = lambda: {"encounter_start_s": "1.0"}
+    plot = launch.write_plot(mon, graph)  # type: ignore[arg-type]
+    assert plot["samples"] == 40 and plot["path"] == str(tmp_path / "f.png")
+    assert plot["k_d"] == 20  # (2.0 s - 1.0 s) / 0.05 s; the package's 0.025 s would put it at 40

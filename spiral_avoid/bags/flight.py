@@ -33,7 +33,7 @@ from spiral_avoid.bags.records import write_encounter_record
 from spiral_avoid.bags.writer import BagWriteError, BagWriter
 from spiral_avoid.core.pipeline import AvoidancePipeline, ControlRecord
 from spiral_avoid.core.rates import FeatureEstimate
-from spiral_avoid.core.supervisor import Mode
+from spiral_avoid.core.supervisor import Mode, setpoint_source
 from spiral_avoid.nodes import topics
 from spiral_avoid.sim.closed_loop import Camera, FlightLog, PlantLike, fly
 from spiral_avoid.sim.encounters import Encounter
@@ -99,9 +99,9 @@ class RecordingPipeline:
         self.decided = False
         self.encounter = encounter
         for topic in RECORDED_TOPICS:
-            writer.add_topic(topic.name, topic.type_name, offered_qos=contract_qos(topic))
+            writer.add_topic(topic.root_name, topic.type_name, offered_qos=contract_qos(topic))
         if encounter is not None:
-            writer.write_msg(topics.ENCOUNTER.name, self.m.String(data=encounter.to_json()), 0)
+            writer.write_msg(topics.ENCOUNTER.root_name, self.m.String(data=encounter.to_json()), 0)
             write_encounter_record(writer, encounter, 0, offered_qos=contract_qos(topics.ENCOUNTER))
 
     def __getattr__(self, name: str) -> Any:
@@ -115,23 +115,23 @@ class RecordingPipeline:
         self._state_ns = ns
         s = self.plant.state
         w, m = self.w, self.m
-        w.write_msg(topics.CLOCK.name, m.Clock(clock=m.stamp(t)), ns)
+        w.write_msg(topics.CLOCK.root_name, m.Clock(clock=m.stamp(t)), ns)
         q = self.q_from_euler(float(s.roll), float(s.pitch), float(s.yaw))
         imu = m.Imu()
-        imu.header.stamp, imu.header.frame_id = m.stamp(t), "base_link"
+        imu.header.stamp, imu.header.frame_id = m.stamp(t), topics.BODY_FRAME
         imu.orientation.x, imu.orientation.y, imu.orientation.z, imu.orientation.w = q
         imu.angular_velocity.z = float(s.yaw_rate)
-        w.write_msg(topics.ATTITUDE.name, imu, ns)
+        w.write_msg(topics.ATTITUDE.root_name, imu, ns)
         vel = m.TwistStamped()
-        vel.header.stamp, vel.header.frame_id = m.stamp(t), "ned"
+        vel.header.stamp, vel.header.frame_id = m.stamp(t), topics.WORLD_FRAME
         vel.twist.linear.x, vel.twist.linear.y, vel.twist.linear.z = (float(v) for v in s.velocity)
         vel.twist.angular.z = float(s.yaw_rate)
-        w.write_msg(topics.VELOCITY.name, vel, ns)
-        w.write_msg(topics.POSE.name, m.pose(t, s.position, q, "ned"), ns)
+        w.write_msg(topics.VELOCITY.root_name, vel, ns)
+        w.write_msg(topics.POSE.root_name, m.pose(t, s.position, q, topics.WORLD_FRAME), ns)
         intr = self.p0 + self.vt * t
-        w.write_msg(topics.TRUTH_OWN.name, m.pose(t, s.position, q, "ned"), ns)
-        w.write_msg(topics.TRUTH_INTRUDER.name, m.pose(t, intr, (0.0, 0.0, 0.0, 1.0), "ned"), ns)
-        w.write_msg(topics.TRUTH_RANGE.name, m.Float64(data=float(np.linalg.norm(intr - s.position))), ns)
+        w.write_msg(topics.TRUTH_OWN.root_name, m.pose(t, s.position, q, topics.WORLD_FRAME), ns)
+        w.write_msg(topics.TRUTH_INTRUDER.root_name, m.pose(t, intr, (0.0, 0.0, 0.0, 1.0), topics.WORLD_FRAME), ns)
+        w.write_msg(topics.TRUTH_RANGE.root_name, m.Float64(data=float(np.linalg.norm(intr - s.position))), ns)
 
     def on_frame(self, t: float, bearing_cam: Any, roll: float, pitch: float, *,
                  overtaking: bool | None = False, angular_size_rad: float | None = None,
@@ -140,17 +140,17 @@ class RecordingPipeline:
 
         self._emit_state(t)
         if angular_size_rad is not None and math.isfinite(angular_size_rad):  # before its bearing, as the sim
-            self.w.write_msg(topics.CAMERA_ANGULAR_SIZE.name, angular_size_msg(t, float(angular_size_rad)), _ns(t))
+            self.w.write_msg(topics.CAMERA_ANGULAR_SIZE.root_name, angular_size_msg(t, float(angular_size_rad)), _ns(t))
         b = np.asarray(bearing_cam, dtype=float).reshape(-1)
         msg = self.m.Vector3Stamped()
-        msg.header.stamp, msg.header.frame_id = self.m.stamp(t), "camera"
+        msg.header.stamp, msg.header.frame_id = self.m.stamp(t), topics.CAMERA_FRAME
         msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in b)
-        self.w.write_msg(topics.CAMERA_BEARING.name, msg, _ns(t))
+        self.w.write_msg(topics.CAMERA_BEARING.root_name, msg, _ns(t))
         est = self.inner.on_frame(t, bearing_cam, roll, pitch, overtaking=overtaking,
                                   angular_size_rad=angular_size_rad, own_velocity_ned=own_velocity_ned)
         if est is not None:  # exactly what feature_ingest publishes (decision rates, rate std, size included)
             msg = features_msg_from_estimate(est, self.inner.size_estimate(t))
-            self.w.write_msg(topics.FEATURES.name, msg, _ns(t))
+            self.w.write_msg(topics.FEATURES.root_name, msg, _ns(t))
         return est
 
     def control_step(self, k: int, t: float, z_dot: float, psi: float, omega: float) -> ControlRecord:
@@ -167,18 +167,18 @@ class RecordingPipeline:
             self.decided = True
             psi_kd = float(self.inner.supervisor.psi_kd or 0.0)
             ref = joint_state(t, topics.REFERENCE_NAMES, (d.sigma_ref, d.gamma_ref, psi_kd))
-            w.write_msg(topics.REFERENCE.name, ref, ns)
+            w.write_msg(topics.REFERENCE.root_name, ref, ns)
             st = decision_status(d, psi_kd=psi_kd, k_d_s=t, overtaking=bool(self.inner.overtaking_used),
                                  source=self.inner.overtaking_source, cue=self.inner.image_cue)
-            w.write_msg(topics.DECISION.name, st, ns)
+            w.write_msg(topics.DECISION.root_name, st, ns)
         if rec.mode is not self.mode:
             self.mode = rec.mode
-            w.write_msg(topics.MODE.name, m.String(data=rec.mode.value), ns)
-        source = "vpc" if rec.mode is Mode.AVOIDING and not rec.note and not rec.fallback else "regular"
-        w.write_msg(topics.SETPOINT.name,
+            w.write_msg(topics.MODE.root_name, m.String(data=rec.mode.value), ns)
+        source = setpoint_source(rec.mode, rec.note, rec.fallback)
+        w.write_msg(topics.SETPOINT.root_name,
                     joint_state(t, topics.SETPOINT_NAMES, (rec.thrust_n, rec.yaw_rate_cmd_radps), frame_id=source), ns)
         if math.isfinite(rec.j_psi):
-            w.write_msg(topics.J_PSI.name, m.Float64(data=float(rec.j_psi)), ns)
+            w.write_msg(topics.J_PSI.root_name, m.Float64(data=float(rec.j_psi)), ns)
         return rec
 
 
@@ -276,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-assert all(t.name in BY_NAME for t in RECORDED_TOPICS)
+assert all(t.root_name in BY_NAME for t in RECORDED_TOPICS)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -177,21 +177,21 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
 
         def on_features(msg: JointState) -> None:
             nonlocal features
-            keep(topics.FEATURES.name, msg, True)
+            keep(topics.FEATURES.root_name, msg, True)
             with lock:
                 features += 1
                 state["last_feature_ns"] = stamp_ns(msg, 0)
                 state["last_feature_ready"] = len(msg.effort) > 0 and msg.effort[0] >= 0.5
 
         def on_reference(msg: JointState) -> None:
-            keep(topics.REFERENCE.name, msg, True)
+            keep(topics.REFERENCE.root_name, msg, True)
             with lock:
                 if out.k_d is None:
                     out.k_d = round(stamp_ns(msg, 0) / (dt * 1e9))
 
         def on_decision(msg: DiagnosticStatus) -> None:
             nonlocal decision
-            keep(topics.DECISION.name, msg, False)
+            keep(topics.DECISION.root_name, msg, False)
             with lock:
                 if decision is None:
                     decision = _decision_dict(msg)
@@ -199,7 +199,7 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
                     out.explanation = msg.message
 
         def on_mode(msg: String) -> None:
-            keep(topics.MODE.name, msg, False)
+            keep(topics.MODE.root_name, msg, False)
             with lock:
                 k = round(state["clock_ns"] / (dt * 1e9))
                 if not out.mode_changes or out.mode_changes[-1][1] != msg.data:
@@ -208,7 +208,7 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
                     out.k_s = k
 
         def on_setpoint(msg: JointState) -> None:
-            keep(topics.SETPOINT.name, msg, True)
+            keep(topics.SETPOINT.root_name, msg, True)
             if len(msg.position) >= 2:
                 with lock:
                     k = round(stamp_ns(msg, 0) / (dt * 1e9))
@@ -218,12 +218,12 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
                 state["last_setpoint_ns"] = max(state["last_setpoint_ns"], stamp_ns(msg, 0))
 
         def on_vpc_output(msg: JointState) -> None:
-            keep(topics.VPC_OUTPUT.name, msg, True)
+            keep(topics.VPC_OUTPUT.root_name, msg, True)
             with lock:
                 state["last_vpc_ns"] = max(state["last_vpc_ns"], stamp_ns(msg, 0))
 
         def on_j_psi(msg: Float64) -> None:
-            keep(topics.J_PSI.name, msg, False)
+            keep(topics.J_PSI.root_name, msg, False)
 
         def on_diagnostics(msg: DiagnosticArray) -> None:
             for st in msg.status:

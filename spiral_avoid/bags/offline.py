@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from spiral_avoid.bags.reader import Bag, BagMessage, decode
-from spiral_avoid.bags.schemas import SchemaError, normalize_type, schema_mismatch
+from spiral_avoid.bags.schemas import SchemaError, normalize_type, schema_mismatch, serialize
 from spiral_avoid.core.decision import Decision
 from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.image_cue import ImageCue
@@ -40,12 +40,18 @@ from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.size_rate import SizeEstimate
 from spiral_avoid.core.supervisor import Mode
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.conversions import Attitude, parse_angular_size, parse_attitude, parse_velocity_ned
+from spiral_avoid.nodes.conversions import (
+    Attitude,
+    parse_angular_size,
+    parse_attitude,
+    parse_velocity_ned,
+    to_native,
+)
 
 REQUIRED = (topics.CAMERA_BEARING, topics.ATTITUDE, topics.VELOCITY)
 OPTIONAL = (topics.CAMERA_ANGULAR_SIZE,)
 """Inputs used when the bag has them."""
-USED = frozenset(t.name for t in (
+USED = frozenset(t.root_name for t in (
     *REQUIRED, *OPTIONAL, topics.DECISION, topics.REFERENCE, topics.SETPOINT, topics.MODE, topics.DIAGNOSTICS,
     topics.ENCOUNTER, topics.TRUTH_OWN, topics.TRUTH_INTRUDER, topics.TRUTH_RANGE,
 ))
@@ -91,6 +97,11 @@ class Inputs:
     """``/camera/angular_size``: (stamp ns, theta rad, message), sorted; empty when the bag has none."""
     own_velocities: list[tuple[int, tuple[float, float, float]]] = field(default_factory=list)
     """The velocities' full NED vectors (m/s), in the order of :attr:`velocities`."""
+    frames: dict[str, dict[str, int]] = field(default_factory=dict)
+    """Per contract input, the ``header.frame_id`` values the bag carried and how many messages had each
+    (before conversion into the native frame)."""
+    legacy_frames: bool = False
+    """The bag carries this package's pre-REP-103 frame names (``base_link`` FRD, ``ned``, ``camera``)."""
 
     @property
     def first_ns(self) -> int:
@@ -124,7 +135,7 @@ def check_topic(bag: Bag, bag_topic: str, topic: topics.Topic) -> None:
     """Raise :class:`ReplayInputError` when ``bag_topic`` has the wrong type or schema for ``topic``."""
     info = bag.topics[bag_topic]
     want = normalize_type(topic.type_name)
-    name = bag_topic if bag_topic == topic.name else f"{bag_topic} (as {topic.name})"
+    name = bag_topic if bag_topic == topic.root_name else f"{bag_topic} (as {topic.root_name})"
     if info.msgtype != want:
         raise ReplayInputError(f"topic {name} has type {info.msgtype or 'unknown'}, expected {want}")
     if info.message_encoding and info.message_encoding != "cdr":
@@ -147,35 +158,91 @@ def _raise_if_reversed(bag: Bag, mapping: Mapping[str, str]) -> None:
             )
 
 
+def legacy_frames(bag: Bag, source: Mapping[str, str]) -> str | None:
+    """A note when ``bag`` was recorded by this package before it adopted REP-103/105 frame names, else None.
+
+    Such bags carry ``base_link`` meaning FRD (not REP-103's FLU), ``ned`` and ``camera``. They are told
+    apart from ROS-convention bags by the world frame of the same bag: the velocity (or pose) messages
+    are in ``ned``, a name no ROS driver writes (MAVROS and REP-105 use ``map``/``odom``, ENU; PX4's ROS 2
+    interface ``odom_ned``), and ``ned`` only ever went with the FRD ``base_link`` here. Those bags are
+    read with the old names mapped onto the native frames, values unchanged (the note says so)."""
+    for t in (topics.VELOCITY, topics.POSE, topics.TRUTH_OWN):
+        name = source.get(t.root_name)
+        info = bag.topics.get(name) if name is not None else None
+        if name is None or info is None or info.msgtype != normalize_type(t.type_name):
+            continue
+        for m in bag.on(name)[:1]:
+            try:
+                frame = str(decode(info.msgtype, m.data).header.frame_id)
+            except SchemaError:
+                continue
+            if frame == "ned":
+                legacy = ", ".join(f"{old} -> {new}" for old, new in topics.LEGACY_FRAMES.items())
+                return (f"{name} is in frame 'ned': a recording of spiral_avoid from before the REP-103/105 "
+                        f"frame names, where base_link was FRD; its frames are read as {legacy} (values unchanged)")
+            return None
+    return None
+
+
+def native_message(topic: topics.Topic, bag_topic: str, msg: Any, m: BagMessage, *, legacy: bool,
+                   seen: dict[str, int] | None = None) -> BagMessage:
+    """Check the frame of ``msg`` (decoded from ``m`` on ``bag_topic``, as ``topic``) and bring ``msg`` into the
+    native frame in place, as the nodes' gates do (:func:`~spiral_avoid.nodes.conversions.to_native`).
+
+    Returns ``m`` itself when ``msg`` was already native, else a copy holding the converted message's
+    bytes (what graph replay publishes and the replay bag stores). Raises :class:`ReplayInputError`
+    naming the topic, the frame and the accepted frames when the frame is neither native nor convertible.
+    ``seen`` counts the frames met (frame -> messages)."""
+    frame = str(msg.header.frame_id)
+    if seen is not None:
+        seen[frame] = seen.get(frame, 0) + 1
+    try:
+        kind = to_native(topic, msg, legacy=legacy)
+    except InvalidInputError:
+        name = bag_topic if bag_topic == topic.root_name else f"{bag_topic} (as {topic.root_name})"
+        stamp = stamp_ns(msg) * 1e-9
+        raise ReplayInputError(
+            f"topic {name}: a message stamped {stamp:.3f} s has frame_id {frame!r}, which is not accepted; "
+            f"accepted: {topics.accepted_frames(topic)} (see README, Frames)"
+        ) from None
+    return m if kind == "native" else replace(m, data=serialize(msg))
+
+
 def load_inputs(bag: Bag, mapping: Mapping[str, str] | None = None) -> Inputs:
     """Decode the replay inputs of ``bag``; raises :class:`ReplayInputError` naming what is missing or wrong."""
     source, problems, _ = resolve_topics(bag, mapping or {})
-    missing = [t for t in REQUIRED if t.name not in source or bag.topics[source[t.name]].count == 0]
+    missing = [t for t in REQUIRED if t.root_name not in source or bag.topics[source[t.root_name]].count == 0]
     if missing:
         _raise_if_reversed(bag, mapping or {})
-        listed = ", ".join(f"{t.name} ({t.type_name})" for t in missing)
+        listed = ", ".join(f"{t.root_name} ({t.type_name})" for t in missing)
         have = ", ".join(sorted(bag.topics)) or "none"
         raise ReplayInputError(
             f"missing replay input(s): {listed}; the bag has: {have} (remap with --map /recorded:/expected)"
         )
     for t in REQUIRED:
-        check_topic(bag, source[t.name], t)
-    inp = Inputs([], [], [], {}, {t.name: source[t.name] for t in REQUIRED}, problems=problems)
+        check_topic(bag, source[t.root_name], t)
+    inp = Inputs([], [], [], {}, {t.root_name: source[t.root_name] for t in REQUIRED}, problems=problems)
+    legacy = legacy_frames(bag, source)
+    if legacy is not None:
+        inp.legacy_frames = True
+        inp.problems.append(legacy)
     undecodable: dict[str, int] = {}
     for t in REQUIRED:
-        msgs = bag.on(source[t.name])
-        inp.counts[t.name] = len(msgs)
+        msgs = bag.on(source[t.root_name])
+        inp.counts[t.root_name] = len(msgs)
         decoded: list[tuple[Any, BagMessage]] = []
         for m in msgs:
             try:
                 decoded.append((decode(bag.topics[m.topic].msgtype, m.data), m))
             except SchemaError:
-                undecodable[t.name] = undecodable.get(t.name, 0) + 1
+                undecodable[t.root_name] = undecodable.get(t.root_name, 0) + 1
         unstamped = bool(decoded) and all(stamp_ns(msg) == 0 for msg, _ in decoded)
         if unstamped and any(m.log_time_ns for _, m in decoded):
-            inp.problems.append(f"{source[t.name]} has no header stamps: its log times are used instead")
+            inp.problems.append(f"{source[t.root_name]} has no header stamps: its log times are used instead")
         for msg, m in decoded:
             ns = m.log_time_ns if unstamped else stamp_ns(msg)
+            m = native_message(t, source[t.root_name], msg, m, legacy=inp.legacy_frames,
+                               seen=inp.frames.setdefault(t.root_name, {}))
             try:
                 if t is topics.CAMERA_BEARING:
                     v = (float(msg.vector.x), float(msg.vector.y), float(msg.vector.z))
@@ -187,7 +254,7 @@ def load_inputs(bag: Bag, mapping: Mapping[str, str] | None = None) -> Inputs:
                     inp.velocities.append((ns, v[2], m))
                     inp.own_velocities.append((ns, v))
             except InvalidInputError:
-                inp.rejected[t.name] = inp.rejected.get(t.name, 0) + 1
+                inp.rejected[t.root_name] = inp.rejected.get(t.root_name, 0) + 1
     for name, n in undecodable.items():
         total = inp.counts[name]
         if n == total:
@@ -202,7 +269,7 @@ def load_inputs(bag: Bag, mapping: Mapping[str, str] | None = None) -> Inputs:
     inp.own_velocities.sort(key=lambda e: e[0])
     _load_sizes(bag, source, inp)
     if not inp.bearings or not inp.attitudes or not inp.velocities:
-        empty = [t.name for t, seq in zip(REQUIRED, (inp.bearings, inp.attitudes, inp.velocities), strict=True)
+        empty = [t.root_name for t, seq in zip(REQUIRED, (inp.bearings, inp.attitudes, inp.velocities), strict=True)
                  if not seq]
         raise ReplayInputError(f"no usable messages on {', '.join(empty)}")
     return inp
@@ -211,7 +278,7 @@ def load_inputs(bag: Bag, mapping: Mapping[str, str] | None = None) -> Inputs:
 def _load_sizes(bag: Bag, source: Mapping[str, str], inp: Inputs) -> None:
     """Decode the optional ``/camera/angular_size`` into ``inp.sizes``; problems are noted, never raised."""
     t = topics.CAMERA_ANGULAR_SIZE
-    name = source.get(t.name)
+    name = source.get(t.root_name)
     if name is None or bag.topics[name].count == 0:
         return
     try:
@@ -219,19 +286,24 @@ def _load_sizes(bag: Bag, source: Mapping[str, str], inp: Inputs) -> None:
     except ReplayInputError as exc:
         inp.problems.append(f"{exc}; replayed without apparent sizes")
         return
-    inp.source_topic[t.name] = name
-    inp.counts[t.name] = bag.topics[name].count
+    inp.source_topic[t.root_name] = name
+    inp.counts[t.root_name] = bag.topics[name].count
     bad = 0
     for m in bag.on(name):
         try:
             msg = decode(bag.topics[m.topic].msgtype, m.data)
+        except SchemaError:
+            bad += 1
+            continue
+        m = native_message(t, name, msg, m, legacy=inp.legacy_frames, seen=inp.frames.setdefault(t.root_name, {}))
+        try:
             stamp, theta = parse_angular_size(msg)
-        except (SchemaError, InvalidInputError):
+        except InvalidInputError:
             bad += 1
             continue
         inp.sizes.append((stamp_ns(msg) if stamp > 0.0 else m.log_time_ns, theta, m))
     if bad:
-        inp.problems.append(f"{bad} of {inp.counts[t.name]} messages on {name} are not valid sizes; skipped")
+        inp.problems.append(f"{bad} of {inp.counts[t.root_name]} messages on {name} are not valid sizes; skipped")
     inp.sizes.sort(key=lambda e: e[0])
 
 

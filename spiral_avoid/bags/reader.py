@@ -15,11 +15,21 @@ among equal times).
 
 Unreadable input (missing path, permission denied, not an MCAP file, nothing inside) raises
 :class:`BagReadError` with a one-line message.
+
+A bag recorded under a vehicle namespace (``spiral-avoid-launch --namespace /uav1 --record``: topics
+``/uav1/camera/bearing``, ``/uav1/clock``, ...) is read as the root-namespace one: when the bag holds
+no contract topic at its root name but holds contract topics under exactly one namespace, that
+namespace is :attr:`Bag.namespace` and is stripped from the names of the topics under it (so
+replay, report and ``--map`` work on it unchanged); a bag with several vehicles' namespaces is read
+as it is, with a problem naming them (``--map`` picks one). ``/diagnostics`` is shared by every
+vehicle: its statuses are named by the node's fully qualified name (``uav1/quadrotor_sim``, see
+:mod:`spiral_avoid.nodes.naming`), which readers resolve with :attr:`Bag.namespace`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import struct
 from collections import Counter
@@ -85,6 +95,8 @@ class Bag:
     problems: list[str] = field(default_factory=list)
     profile: str = ""
     library: str = ""
+    namespace: str = ""
+    """The vehicle namespace the bag was recorded under (``/uav1``), stripped from its topic names; '' = root."""
 
     @property
     def damaged(self) -> bool:
@@ -394,6 +406,11 @@ def read_bag(path: str | Path) -> Bag:
                      v.type_hash, counts.get(k, 0))
         for k, v in topics.items()
     }
+    namespace, renamed = detect_namespace(list(topics), problems)
+    if renamed:
+        messages = [BagMessage(renamed.get(m.topic, m.topic), m.log_time_ns, m.publish_time_ns, m.data)
+                    for m in messages]
+        topics = {renamed.get(k, k): dataclasses.replace(v, topic=renamed.get(k, k)) for k, v in topics.items()}
     custom: dict[str, str] = {}
     if meta and isinstance(meta.get("custom_data"), dict):
         custom = {str(k): str(v) for k, v in meta["custom_data"].items()}
@@ -410,4 +427,27 @@ def read_bag(path: str | Path) -> Bag:
         problems=problems,
         profile=header_profile,
         library=library,
+        namespace=namespace,
     )
+
+
+def detect_namespace(names: list[str], problems: list[str]) -> tuple[str, dict[str, str]]:
+    """(namespace, {recorded name: name read}) of a bag whose topics are ``names`` (see the module doc):
+    ``("", {})`` for a root-namespace bag or an ambiguous one (then a line in ``problems``)."""
+    from spiral_avoid.nodes.topics import ALL_TOPICS
+
+    relative = [t.name for t in ALL_TOPICS if not t.name.startswith("/")]
+    have = set(names)
+    if any("/" + r in have for r in relative):
+        return "", {}
+    found = sorted({n[: -len(r) - 1] for n in names for r in relative
+                    if n.endswith("/" + r) and len(n) > len(r) + 2 and n.startswith("/")})
+    if not found:
+        return "", {}
+    if len(found) > 1:
+        problems.append(f"the bag holds the topics of several namespaces ({', '.join(found)}); read as recorded "
+                        "(select one vehicle with --map)")
+        return "", {}
+    ns = found[0]
+    renamed = {n: n[len(ns):] for n in names if n.startswith(ns + "/") and n[len(ns):] not in have}
+    return ns, renamed

@@ -27,9 +27,15 @@ of wall time (default 0.5 s); a recorder killed with SIGKILL leaves a readable b
 the last flush period. SIGINT/SIGTERM close the bag properly (summary, footer, ``metadata.yaml``).
 Prints ``recording to DIR`` on stdout once subscribed.
 
-Status: ``/diagnostics`` (status named ``recorder``: bag, messages, topics, flushes, and
-``count:<topic>``, the messages written of each topic) every ``--report-period`` s (default 1) of
-wall time.
+Namespace (``--ros-args -r __ns:=/uav1 -r /clock:=/uav1/clock``): every name, given or of the
+contract, is resolved as the node resolves it, so the bag holds ``/uav1/camera/bearing``, ... (the
+names the graph under ``/uav1`` uses; replay and report read such a bag as the root-namespace one, see
+:mod:`spiral_avoid.bags.reader`); ``--all`` then records only that namespace's topics and the shared
+one-token ones (``/diagnostics``, ``/rosout``, ...), never another vehicle's ``/uav2/...``.
+
+Status: ``/diagnostics`` (status named ``recorder``, ``uav1/recorder`` under ``/uav1``: bag, messages,
+topics, flushes, and ``count:<topic>``, the messages written of each topic, as named in the bag)
+every ``--report-period`` s (default 1) of wall time.
 With ``--wait-for-publishers`` the first report is held back until every listed topic has a
 publisher matched to the recorder's subscription (checked every 0.1 s of wall time), so a
 launcher that waits for the recorder's report (``spiral-avoid-launch --record``) starts the run
@@ -51,7 +57,7 @@ from spiral_avoid.bags.schemas import SchemaError, msg_class, normalize_type
 from spiral_avoid.bags.writer import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD_S, BagWriteError, BagWriter, QosDict
 
 NODE_NAME = "recorder"
-ENCOUNTER_TOPIC, ENCOUNTER_TYPE = "/sim/encounter", "std_msgs/msg/String"
+ENCOUNTER_TYPE = "std_msgs/msg/String"
 SUB_DEPTH = 100
 
 
@@ -77,7 +83,8 @@ def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclu
     from rclpy.node import Node
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    from spiral_avoid.nodes.topics import DIAGNOSTICS, qos_for
+    from spiral_avoid.nodes.naming import node_status_name
+    from spiral_avoid.nodes.topics import DIAGNOSTICS, ENCOUNTER, qos_for
 
     class RecorderNode(Node):
         """Raw subscriptions to the recorded topics; writes every message to ``writer``."""
@@ -85,17 +92,21 @@ def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclu
         def __init__(self) -> None:
             super().__init__(NODE_NAME, **node_kwargs)
             self.writer = writer
-            self.wanted = None if topics is None else list(dict.fromkeys(topics))
+            # Every name is resolved as this node resolves it (namespace, remap rules): what the bag holds.
+            self.namespace = str(self.get_namespace()).rstrip("/")
+            self.contract = {self.resolve_topic_name(t.name): t for t in BY_NAME.values()}
+            self.encounter_topic = self.resolve_topic_name(ENCOUNTER.name)
+            self.wanted = None if topics is None else list(dict.fromkeys(self.resolve_topic_name(t) for t in topics))
             self.exclude = re.compile(exclude) if exclude else None
             self.subs: dict[str, Any] = {}
             self.types: dict[str, str] = {}
             self.skipped: set[str] = set()
             self.received = 0
-            self.waiting_for = [t for t in dict.fromkeys(wait_for_publishers) if t]
+            self.waiting_for = [self.resolve_topic_name(t) for t in dict.fromkeys(wait_for_publishers) if t]
             """Topics that must have a matched publisher before the first /diagnostics report."""
             steady = Clock(clock_type=ClockType.STEADY_TIME)
-            for name in self.wanted if self.wanted is not None else list(BY_NAME):
-                t = BY_NAME.get(name)
+            for name in self.wanted if self.wanted is not None else list(self.contract):
+                t = self.contract.get(name)
                 if t is not None and self._selected(name):
                     self._subscribe(name, t.type_name, qos_for(t))
             self.discover()
@@ -126,7 +137,7 @@ def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclu
             """Publish the recorder's status on ``/diagnostics`` (so launchers can wait for it)."""
             if self.waiting_for:
                 return
-            st = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.get_name(), hardware_id="spiral_avoid",
+            st = DiagnosticStatus(level=DiagnosticStatus.OK, name=node_status_name(self), hardware_id="spiral_avoid",
                                   message=f"recording to {self.writer.path}")
             values = {"messages": str(self.writer.message_count), "topics": str(len(self.writer.topics)),
                       "flushes": str(self.writer.flushes), "bag": str(self.writer.path),
@@ -139,7 +150,16 @@ def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclu
         def _selected(self, name: str) -> bool:
             if self.wanted is not None and name not in self.wanted:
                 return False
+            if self.wanted is None and not self._ours(name):
+                return False
             return not (self.exclude is not None and self.exclude.search(name))
+
+        def _ours(self, name: str) -> bool:
+            """``--all`` under a namespace: the namespace's topics and the shared one-token ones
+            (``/diagnostics``, ``/rosout``, ``/tf``), not another vehicle's (``/uav2/...``)."""
+            if not self.namespace:
+                return True
+            return name.startswith(self.namespace + "/") or name.count("/") == 1
 
         def _log(self) -> Any:
             return self.get_logger()  # type: ignore[no-untyped-call]
@@ -204,16 +224,17 @@ def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclu
             pub = info.get("source_timestamp") if isinstance(info, dict) else None
             self.writer.write(topic, data, now, publish_time_ns=int(pub) if pub else now)
             self.received += 1
-            if topic == ENCOUNTER_TOPIC and self.types.get(topic) == ENCOUNTER_TYPE:
+            if topic == self.encounter_topic and self.types.get(topic) == ENCOUNTER_TYPE:
                 self._record_encounter(data, now)
 
         def _record_encounter(self, data: bytes, now: int) -> None:
             """The bag-only typed twin of the encounter JSON (:mod:`spiral_avoid.bags.records`)."""
             enc = encounter_from_json_cdr(data)
             if enc is None:
-                self._log().warning(f"{ENCOUNTER_TOPIC}: not an encounter record; recorded as received only")
+                self._log().warning(f"{self.encounter_topic}: not an encounter record; recorded as received only")
                 return
-            write_encounter_record(self.writer, enc, now, offered_qos=self.writer.topics[ENCOUNTER_TOPIC].offered_qos)
+            offered = self.writer.topics[self.encounter_topic].offered_qos
+            write_encounter_record(self.writer, enc, now, offered_qos=offered)
 
     return RecorderNode()
 

@@ -24,7 +24,18 @@ Writes a new bag (``--out``, default ``<BAG>_replay_<mode>``; ``--no-bag`` skips
 and the replayed outputs, prints a summary (``--json``: the JSON report instead) and writes the JSON
 report to ``--report FILE``. Exit status: 0 when the bag was read completely and the replay ran;
 2 with a one-line error when the path is unreadable, the bag is empty, truncated or corrupted
-(what could be read is still replayed and reported), or inputs are missing or of the wrong type.
+(what could be read is still replayed and reported), or inputs are missing or of the wrong type, or an
+input message is in a frame that is neither native nor convertible (the error names the topic, the
+frame and the accepted frames).
+
+Frames: every input message's ``header.frame_id`` is checked. Native frames (``base_link_frd``,
+``odom_ned``, ``camera_frd``) are used as they are; ROS-convention ones (attitude in ``base_link``,
+FLU w.r.t. ENU; velocity in ``odom``/``map``, ENU; bearing and size in ``*_optical(_frame)``) are
+converted by the same functions the nodes' gates use (``spiral_avoid.nodes.conversions.to_native``),
+and the replay bag and graph replay carry the converted messages. Bags this package recorded before
+the REP-103/105 names (``base_link`` meaning FRD, ``ned``, ``camera``) are recognised by their world
+frame ``ned`` and read with those names mapped onto the native frames (a note in ``problems``). The
+report's ``input_frames`` lists the frames each input carried.
 """
 
 from __future__ import annotations
@@ -66,8 +77,9 @@ from spiral_avoid.bags.writer import BagWriteError, BagWriter
 from spiral_avoid.core.errors import SpiralAvoidError
 from spiral_avoid.core.local_params import file_local_specs, node_local_keys
 from spiral_avoid.core.params import load_params, params_dir
-from spiral_avoid.core.supervisor import Mode
+from spiral_avoid.core.supervisor import Mode, setpoint_source
 from spiral_avoid.nodes import topics
+from spiral_avoid.nodes.naming import status_name
 
 REPORT_TOPIC = "/replay/report"
 REPLAY_OUTPUTS = (topics.FEATURES, topics.REFERENCE, topics.DECISION, topics.VPC_OUTPUT, topics.MODE, topics.J_PSI,
@@ -93,10 +105,10 @@ def replayed_outputs(res: ReplayResult) -> Outputs:
 
 def encounter_of(bag: Bag) -> dict[str, Any] | None:
     """The encounter record (``/sim/encounter`` JSON, else ``custom_data``), or None."""
-    info = bag.topics.get(topics.ENCOUNTER.name)
+    info = bag.topics.get(topics.ENCOUNTER.root_name)
     texts: list[str] = []
     if info is not None and info.msgtype == topics.ENCOUNTER.type_name:
-        for m in bag.on(topics.ENCOUNTER.name)[:1]:
+        for m in bag.on(topics.ENCOUNTER.root_name)[:1]:
             with contextlib.suppress(SchemaError):
                 texts.append(str(decode(info.msgtype, m.data).data))
     if "encounter.json" in bag.custom_data:
@@ -113,11 +125,11 @@ def encounter_of(bag: Bag) -> dict[str, Any] | None:
 
 def min_recorded_range(bag: Bag) -> float | None:
     """Smallest ``/sim/range`` value in the bag (ground truth), m."""
-    info = bag.topics.get(topics.TRUTH_RANGE.name)
+    info = bag.topics.get(topics.TRUTH_RANGE.root_name)
     if info is None or info.msgtype != topics.TRUTH_RANGE.type_name:
         return None
     best: float | None = None
-    for m in bag.on(topics.TRUTH_RANGE.name):
+    for m in bag.on(topics.TRUTH_RANGE.root_name):
         try:
             v = float(decode(info.msgtype, m.data).data)
         except SchemaError:
@@ -129,16 +141,16 @@ def min_recorded_range(bag: Bag) -> float | None:
 
 def encounter_start_s(bag: Bag) -> float | None:
     """Sim time at which the encounter started (``quadrotor_sim`` status on ``/diagnostics``), or None."""
-    info = bag.topics.get(topics.DIAGNOSTICS.name)
+    info = bag.topics.get(topics.DIAGNOSTICS.root_name)
     if info is None or info.msgtype != topics.DIAGNOSTICS.type_name:
         return None
-    for m in bag.on(topics.DIAGNOSTICS.name):
+    for m in bag.on(topics.DIAGNOSTICS.root_name):
         try:
             msg = decode(info.msgtype, m.data)
         except SchemaError:
             continue
         for st in msg.status:
-            if str(st.name).lstrip("/") == "quadrotor_sim":
+            if str(st.name).lstrip("/") == status_name(bag.namespace, "quadrotor_sim"):  # shared /diagnostics
                 for kv in st.values:
                     if kv.key == "encounter_start_s" and kv.value:
                         try:
@@ -194,11 +206,13 @@ def build_report(*, bag: Bag, bag_arg: str, mode: str, inputs: Inputs, ignored: 
         "truncated": bag.truncated,
         "corrupted": bag.corrupted,
         "problems": problems,
-        "inputs": {t.name: inputs.counts.get(t.name, 0) for t in REQUIRED},
+        "inputs": {t.root_name: inputs.counts.get(t.root_name, 0) for t in REQUIRED},
         "input_topics": dict(inputs.source_topic),
+        "input_frames": {name: dict(sorted(seen.items())) for name, seen in sorted(inputs.frames.items())},
         "ignored_topics": ignored,
         "encounter": encounter_of(bag),
         "encounter_start_s": start,
+        "namespace": bag.namespace or None,  # the vehicle namespace the bag was recorded under (read as root)
         "overtaking": overtaking,
         "control_period_s": dt,
         "decision": decision,
@@ -244,30 +258,30 @@ def write_replay_bag(out: Path, *, bag: Bag, inputs: Inputs, outputs: list[tuple
     w = BagWriter(out, custom_data=custom, flush_period_s=math.inf)
     try:
         for t in REQUIRED:
-            info = bag.topics[inputs.source_topic[t.name]]
-            w.add_topic(t.name, t.type_name, offered_qos=contract_qos(t), definition=info.definition or None)
+            info = bag.topics[inputs.source_topic[t.root_name]]
+            w.add_topic(t.root_name, t.type_name, offered_qos=contract_qos(t), definition=info.definition or None)
         for t in OPTIONAL:
-            if t.name in inputs.source_topic:
-                info = bag.topics[inputs.source_topic[t.name]]
-                w.add_topic(t.name, t.type_name, offered_qos=contract_qos(t), definition=info.definition or None)
+            if t.root_name in inputs.source_topic:
+                info = bag.topics[inputs.source_topic[t.root_name]]
+                w.add_topic(t.root_name, t.type_name, offered_qos=contract_qos(t), definition=info.definition or None)
         seq_inputs = ((topics.CAMERA_BEARING, inputs.bearings), (topics.ATTITUDE, inputs.attitudes),
                       (topics.VELOCITY, inputs.velocities), (topics.CAMERA_ANGULAR_SIZE, inputs.sizes))
         for t, items in seq_inputs:
             for ns, _, m in items:
-                entries.append((ns, seq, t.name, m.data))
+                entries.append((ns, seq, t.root_name, m.data))
                 seq += 1
         for t in TRUTH:
-            truth = bag.topics.get(t.name)
+            truth = bag.topics.get(t.root_name)
             if truth is None or truth.msgtype != t.type_name:
                 continue
-            w.add_topic(t.name, t.type_name, offered_qos=contract_qos(t), definition=truth.definition or None)
-            for m in bag.on(t.name):
-                entries.append((m.log_time_ns, seq, t.name, m.data))
+            w.add_topic(t.root_name, t.type_name, offered_qos=contract_qos(t), definition=truth.definition or None)
+            for m in bag.on(t.root_name):
+                entries.append((m.log_time_ns, seq, t.root_name, m.data))
                 seq += 1
         produced = {topic for _, topic, _ in outputs}
         for t in REPLAY_OUTPUTS:
-            if t.name in produced:
-                w.add_topic(t.name, t.type_name, offered_qos=contract_qos(t))
+            if t.root_name in produced:
+                w.add_topic(t.root_name, t.type_name, offered_qos=contract_qos(t))
         for ns, topic, msg in outputs:
             entries.append((ns, seq, topic, serialize(msg)))
             seq += 1
@@ -292,26 +306,26 @@ def offline_outputs(res: ReplayResult) -> list[tuple[int, str, Any]]:
     for f in res.frames:
         e = f.estimate
         if e is not None:  # as feature_ingest publishes them: decision rates, rate std and size included
-            out.append((_ns(f.t), topics.FEATURES.name, features_msg_from_estimate(e, f.size)))
+            out.append((_ns(f.t), topics.FEATURES.root_name, features_msg_from_estimate(e, f.size)))
     prev: Mode | None = None
     for r in res.records:
         ns = _ns(r.t)
         if res.k_d is not None and r.k == res.k_d and res.decision is not None:
             psi_kd = float(res.psi_kd or 0.0)
             d = res.decision
-            out.append((ns, topics.REFERENCE.name,
+            out.append((ns, topics.REFERENCE.root_name,
                         joint_state(r.t, topics.REFERENCE_NAMES, (d.sigma_ref, d.gamma_ref, psi_kd))))
-            out.append((ns, topics.DECISION.name,
+            out.append((ns, topics.DECISION.root_name,
                         decision_status(d, psi_kd=psi_kd, k_d_s=r.t, overtaking=bool(res.overtaking),
                                         source=res.overtaking_source, cue=res.image_cue)))
         if r.mode is not prev:
-            out.append((ns, topics.MODE.name, String(data=r.mode.value)))
+            out.append((ns, topics.MODE.root_name, String(data=r.mode.value)))
             prev = r.mode
-        source = "vpc" if r.mode is Mode.AVOIDING and not r.note and not r.fallback else "regular"
-        out.append((ns, topics.SETPOINT.name,
+        source = setpoint_source(r.mode, r.note, r.fallback)
+        out.append((ns, topics.SETPOINT.root_name,
                     joint_state(r.t, topics.SETPOINT_NAMES, (r.thrust_n, r.yaw_rate_cmd_radps), frame_id=source)))
         if math.isfinite(r.j_psi):
-            out.append((ns, topics.J_PSI.name, Float64(data=float(r.j_psi))))
+            out.append((ns, topics.J_PSI.root_name, Float64(data=float(r.j_psi))))
     return out
 
 

@@ -22,6 +22,7 @@ from spiral_avoid.bags.offline import stamp_ns
 from spiral_avoid.bags.reader import Bag, decode
 from spiral_avoid.bags.schemas import SchemaError
 from spiral_avoid.nodes import topics
+from spiral_avoid.nodes.naming import status_name
 
 THRUST_TOL_N = 1e-6
 YAW_RATE_TOL_RADPS = 1e-6
@@ -99,7 +100,7 @@ def recorded_outputs(bag: Bag, dt: float, source: Mapping[str, str] | None = Non
     src = dict(source or {})
 
     def name(t: topics.Topic) -> str:
-        return src.get(t.name, t.name)
+        return src.get(t.root_name, t.root_name)
 
     def typed(t: topics.Topic) -> bool:
         info = bag.topics.get(name(t))
@@ -141,7 +142,7 @@ def recorded_outputs(bag: Bag, dt: float, source: Mapping[str, str] | None = Non
     if typed(topics.DIAGNOSTICS):
         for msg, _ in _decoded(bag, name(topics.DIAGNOSTICS)):
             for st in msg.status:
-                if st.name == "resolution_supervisor":
+                if str(st.name).lstrip("/") == status_name(bag.namespace, "resolution_supervisor"):
                     for kv in st.values:
                         if kv.key == "k_s":
                             with contextlib.suppress(ValueError):

@@ -19,6 +19,8 @@ Vec3 = NDArray[np.float64]
 Mat3 = NDArray[np.float64]
 
 MIN_BEARING_NORM = 1e-9
+MIN_QUATERNION_NORM = 1e-6
+"""A quaternion shorter than this has no direction: refused, not normalised."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +88,18 @@ def rot_yaw(psi: float) -> Mat3:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def mount_matrix(roll: float, pitch: float, yaw: float) -> Mat3:
+    """Camera -> body rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` of the camera mount angles, rad."""
+    return np.asarray(rot_yaw(yaw) @ rot_pitch(pitch) @ rot_roll(roll), dtype=float)
+
+
+def mount_from_rpy(rpy: ArrayLike) -> Mat3 | None:
+    """The mount of the ``camera_mount_rpy_rad`` parameter (roll, pitch, yaw, rad); None for a camera
+    aligned with the body (all zero), which de-rotation then skips exactly."""
+    angles = _finite_vector(rpy, "camera_mount_rpy_rad")
+    return None if not np.any(angles) else mount_matrix(*(float(a) for a in angles))
+
+
 def derotation_matrix(roll: float, pitch: float) -> Mat3:
     """oR_c = R(theta) R(phi) of eq. (19): camera/body frame -> level, yaw-aligned frame.
 
@@ -129,3 +143,31 @@ def rotate_into_camera(p_level: ArrayLike, roll: float, pitch: float, *, mount: 
     if mount is not None:
         v = np.asarray(mount, dtype=float).T @ v
     return np.asarray(v, dtype=float)
+
+
+# --- attitude quaternions (ZYX Euler, FRD body w.r.t. NED, ROS order x, y, z, w) -------------------
+def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """ZYX Euler angles (rad) -> unit quaternion ``(x, y, z, w)`` of ``Rz(yaw) Ry(pitch) Rx(roll)``."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+        cr * cp * cy + sr * sp * sy,
+    )
+
+
+def euler_from_quaternion(x: float, y: float, z: float, w: float) -> tuple[float, float, float]:
+    """Quaternion (any non-zero norm) -> ZYX Euler angles ``(roll, pitch, yaw)``, rad; yaw in [-pi, pi]."""
+    if not all(math.isfinite(v) for v in (x, y, z, w)):
+        raise InvalidInputError(f"attitude quaternion has a non-finite component: {(x, y, z, w)!r}")
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if n < MIN_QUATERNION_NORM:
+        raise InvalidInputError(f"attitude quaternion has (near) zero norm {n:.3g}")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw

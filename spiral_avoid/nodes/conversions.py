@@ -4,9 +4,12 @@ Every ``parse_*`` function checks its message completely (names, lengths, NaN/in
 :class:`~spiral_avoid.core.errors.InvalidInputError` with a one-line reason, so a node turns any bad
 input into a counter and a throttled log line instead of a traceback. Builders never emit NaN.
 
-Attitude convention (``sensor_msgs/Imu`` on ``/vehicle/attitude``): ``orientation`` is the rotation
-of the body FRD frame w.r.t. NED, i.e. it maps body vectors to NED; its ZYX Euler angles are
-``R = Rz(yaw) Ry(pitch) Rx(roll)``. ``angular_velocity`` is the body (FRD) rate, rad/s.
+Attitude convention (``sensor_msgs/Imu`` on ``/vehicle/attitude``, frame ``base_link_frd``):
+``orientation`` is the rotation of the body FRD frame w.r.t. NED, i.e. it maps body vectors to NED;
+its ZYX Euler angles are ``R = Rz(yaw) Ry(pitch) Rx(roll)``. ``angular_velocity`` is the body (FRD)
+rate, rad/s. Inputs in the ROS convention (REP-103: ``base_link`` FLU w.r.t. ENU, ``odom``/``map``
+ENU, ``*_optical_frame`` cameras) are converted into these frames by :func:`to_native` before any
+parsing (the gate of every subscription runs it); every other frame is refused.
 """
 
 from __future__ import annotations
@@ -32,8 +35,11 @@ from rclpy.parameter import Parameter
 from rclpy.subscription import Subscription
 from sensor_msgs.msg import Imu, JointState
 
+from spiral_avoid.core import frames
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
+from spiral_avoid.core.geometry import euler_from_quaternion as euler_from_quaternion  # re-exported for the nodes
+from spiral_avoid.core.geometry import quaternion_from_euler as quaternion_from_euler
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.params import ParamSpec, ParamValue, validate_value
 from spiral_avoid.core.rates import FeatureEstimate
@@ -48,10 +54,10 @@ from spiral_avoid.nodes.common import (
     stamp_to_s,
 )
 from spiral_avoid.nodes.loop_timing import LoopTiming
+from spiral_avoid.nodes.naming import node_status_name
 
 _T = TypeVar("_T")
 
-MIN_QUATERNION_NORM = 1e-6
 
 # --- time ------------------------------------------------------------------------------------------
 
@@ -78,33 +84,6 @@ def age_ok(now: float, stamp: float, max_age_s: float, *, max_ahead_s: float = 0
 
 
 # --- attitude --------------------------------------------------------------------------------------
-
-
-def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """ZYX Euler angles (rad) -> unit quaternion ``(x, y, z, w)`` of ``Rz(yaw) Ry(pitch) Rx(roll)``."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-        cr * cp * cy + sr * sp * sy,
-    )
-
-
-def euler_from_quaternion(x: float, y: float, z: float, w: float) -> tuple[float, float, float]:
-    """Quaternion (any non-zero norm) -> ZYX Euler angles ``(roll, pitch, yaw)``, rad; yaw in [-pi, pi]."""
-    if not all(math.isfinite(v) for v in (x, y, z, w)):
-        raise InvalidInputError(f"attitude quaternion has a non-finite component: {(x, y, z, w)!r}")
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if n < MIN_QUATERNION_NORM:
-        raise InvalidInputError(f"attitude quaternion has (near) zero norm {n:.3g}")
-    x, y, z, w = x / n, y / n, z / n, w / n
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 @dataclass(frozen=True)
@@ -312,7 +291,7 @@ def parse_features_size(msg: JointState) -> SizeEstimate | None:
     return SizeEstimate(stamp_to_s(msg.header.stamp), theta, rate, std, int(frames), ready >= 0.5)
 
 
-def angular_size_msg(t: float, theta: float, *, frame_id: str = "camera") -> JointState:
+def angular_size_msg(t: float, theta: float, *, frame_id: str = topics.CAMERA_FRAME) -> JointState:
     """CAMERA_ANGULAR_SIZE: ``name ["angular_size"]``, ``position [theta]`` (rad), stamp ``t`` (s) = its bearing's."""
     return joint_state(t, (topics.SIZE_NAME,), (theta,), frame_id=frame_id)
 
@@ -533,6 +512,8 @@ class NodeHealth:
         now = now_s(self.node)
         problems: list[str] = []
         values: list[KeyValue] = []
+        ready = all(self._last_stamp.get(n) is not None for n, spec in self.inputs.items() if spec.required)
+        values.append(KeyValue(key="inputs_ready", value=str(ready).lower()))  # every required input seen once
         for name, spec in self.inputs.items():
             stamp = self._last_stamp.get(name)
             if stamp is None:
@@ -557,7 +538,7 @@ class NodeHealth:
         values.extend(KeyValue(key=k, value=v) for k, v in self._info.items())
         st = DiagnosticStatus()
         st.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
-        st.name = self.node.get_name()
+        st.name = node_status_name(self.node)  # fully qualified: /diagnostics is shared by namespaces
         st.hardware_id = "spiral_avoid"
         st.message = "; ".join(problems) if problems else "ok"
         st.values = values
@@ -578,6 +559,97 @@ class NodeHealth:
             self._pub.publish(arr)
         except Exception as exc:  # diagnostics must never take the node down
             self._log("diagnostics", f"cannot publish diagnostics: {exc}", warn=True)
+
+
+# --- frames: ROS-convention inputs into the native frames ------------------------------------------
+
+
+def _vec(v: Any) -> frames.Vec3:
+    return (float(v.x), float(v.y), float(v.z))
+
+
+def _set_vec(v: Any, xyz: frames.Vec3) -> None:
+    v.x, v.y, v.z = xyz
+
+
+def _quat(q: Any) -> frames.Quat:
+    return (float(q.x), float(q.y), float(q.z), float(q.w))
+
+
+def _set_quat(q: Any, xyzw: frames.Quat) -> None:
+    q.x, q.y, q.z, q.w = xyzw
+
+
+def _imu_from_ros(msg: Imu) -> None:
+    """Imu in ``base_link``: orientation FLU w.r.t. ENU, rates and accelerations FLU -> FRD w.r.t. NED, FRD."""
+    _set_quat(msg.orientation, frames.flu_enu_to_frd_ned(_quat(msg.orientation)))
+    _set_vec(msg.angular_velocity, frames.flu_to_frd(_vec(msg.angular_velocity)))
+    _set_vec(msg.linear_acceleration, frames.flu_to_frd(_vec(msg.linear_acceleration)))
+    for name in ("orientation_covariance", "angular_velocity_covariance", "linear_acceleration_covariance"):
+        setattr(msg, name, list(frames.covariance_flu_to_frd(list(getattr(msg, name)))))
+
+
+def _twist_from_ros(msg: Any) -> None:
+    """TwistStamped in ``odom``/``map``: linear (m/s) and angular (rad/s) ENU -> NED."""
+    _set_vec(msg.twist.linear, frames.enu_to_ned(_vec(msg.twist.linear)))
+    _set_vec(msg.twist.angular, frames.enu_to_ned(_vec(msg.twist.angular)))
+
+
+def _pose_from_ros(msg: Any) -> None:
+    """PoseStamped in ``odom``/``map``: position ENU -> NED (m), orientation FLU w.r.t. ENU -> FRD w.r.t. NED."""
+    p = msg.pose.position
+    p.x, p.y, p.z = frames.enu_to_ned(_vec(p))
+    _set_quat(msg.pose.orientation, frames.flu_enu_to_frd_ned(_quat(msg.pose.orientation)))
+
+
+def _vector_from_optical(msg: Any) -> None:
+    """Vector3Stamped bearing in an optical frame (z forward, x right, y down) -> the camera's FRD frame."""
+    _set_vec(msg.vector, frames.optical_to_frd(_vec(msg.vector)))
+
+
+def _frame_only(msg: Any) -> None:
+    """An apparent size (rad) is the same in every frame of the camera: only the name changes."""
+
+
+_FROM_ROS: dict[str, Callable[[Any], None]] = {
+    "sensor_msgs/msg/Imu": _imu_from_ros,
+    "geometry_msgs/msg/TwistStamped": _twist_from_ros,
+    "geometry_msgs/msg/PoseStamped": _pose_from_ros,
+    "geometry_msgs/msg/Vector3Stamped": _vector_from_optical,
+    "sensor_msgs/msg/JointState": _frame_only,
+}
+"""The conversion of each input type from its topic's ROS-convention frames (see :mod:`.topics`)."""
+
+
+def frame_refusal(topic: topics.Topic, frame_id: str) -> str:
+    """The one-line reason a message of ``topic`` in ``frame_id`` is refused: the frame and the accepted ones."""
+    return f"{topic.name}: frame_id {frame_id!r} is not accepted; accepted: {topics.accepted_frames(topic)}"
+
+
+def to_native(topic: topics.Topic, msg: Any, *, legacy: bool = False) -> str:
+    """Bring ``msg`` of ``topic``, in place, into the topic's native frame (``frame_ids[0]``).
+
+    Returns ``"native"`` (nothing to do), ``"ros"`` (converted from a REP-103/105 frame by
+    :mod:`spiral_avoid.core.frames`, ``header.frame_id`` set to the native one) or ``"legacy"`` (with
+    ``legacy``: a frame name of this package's earlier bags, :data:`~.topics.LEGACY_FRAMES`, in which
+    ``base_link`` was FRD; renamed, values unchanged). Raises :class:`InvalidInputError` with
+    :func:`frame_refusal` for any other frame. Non-finite values are converted as they are: the parser
+    that follows rejects them.
+    """
+    frame = str(msg.header.frame_id)
+    kind = topics.frame_kind(topic, frame)
+    if kind == "native":
+        return kind
+    native = topic.frame_ids[0] if topic.frame_ids else ""
+    if legacy and topics.LEGACY_FRAMES.get(frame) == native:
+        msg.header.frame_id = native
+        return "legacy"
+    convert = _FROM_ROS.get(topic.type_name)
+    if kind is None or convert is None:
+        raise InvalidInputError(frame_refusal(topic, frame))
+    convert(msg)
+    msg.header.frame_id = native
+    return kind
 
 
 # --- input admission: frame and rate before any parsing ---------------------------------------------
@@ -657,9 +729,11 @@ class InputGate:
 
     The rate limit is the topic's token bucket (``rate_limit_hz``, ``rate_burst``; see
     :mod:`~spiral_avoid.nodes.topics`): a message that finds it empty is dropped and counted
-    (``dropped_<name>_flood``) and the subscription is paused until a token is back. A message whose
-    ``header.frame_id`` is not one of the topic's ``frame_ids`` is rejected and counted
-    (``rejected_<name>_frame``). Both log through :class:`NodeHealth`, rate-limited.
+    (``dropped_<name>_flood``) and the subscription is paused until a token is back. A message in one
+    of the topic's ROS-convention frames (``ros_frames``) is converted in place into the native frame
+    (:func:`to_native`), so the callback only ever sees native frames; one in any other frame is
+    rejected and counted (``rejected_<name>_frame``; the log names the frame and the accepted ones).
+    Both log through :class:`NodeHealth`, rate-limited; conversions are counted (``converted_<name>``).
     """
 
     def __init__(self, node: Node, health: NodeHealth, name: str, topic: topics.Topic) -> None:
@@ -686,16 +760,14 @@ class InputGate:
                     f"{self.topic.name} above {bucket.rate_hz:g} messages/s: message dropped, input paused",
                 )
                 return False
-        frames = self.frame_ids
-        if frames is not None:
-            frame = msg.header.frame_id
-            if frame not in frames:
-                self.health.reject(
-                    f"{self.name}_frame",
-                    f"{self.topic.name}: frame_id {frame!r} is not the contract's "
-                    f"{' or '.join(repr(f) for f in frames)}",
-                )
+        if self.frame_ids is not None:
+            try:
+                kind = to_native(self.topic, msg)
+            except InvalidInputError as exc:
+                self.health.reject(f"{self.name}_frame", str(exc))
                 return False
+            if kind != "native":
+                self.health.count(f"converted_{self.name}")
         return True
 
 

@@ -41,7 +41,10 @@ avoidance_decision, vpc_controller) is detected two ways:
   ``heartbeat_timeout_s`` of wall time is *lost* (checked every :data:`LIVENESS_CHECK_S` and at each
   tick); a node that never reported is not (start-up). The launcher sets the watched nodes' period to
   0.1 s and this timeout to 0.4 s, so a loss is detected within 0.5 s of the node's last report; the
-  default, 3.5 s, suits the nodes' own 1 s default period (``ros2 run``, graph replay).
+  default, 3.5 s, suits the nodes' own 1 s default period (``ros2 run``, graph replay). ``/diagnostics``
+  is shared by every vehicle of the domain: a watched name is resolved in this node's namespace and
+  matched against the status names (fully qualified, :func:`~spiral_avoid.nodes.naming.status_name`),
+  so under ``/uav1`` only ``uav1/feature_ingest`` is ``feature_ingest``'s heartbeat.
 
 While a watched node is lost and the mode is ``avoiding``, steps do not wait for VPC outputs and fly
 regular control holding the altitude and heading of the moment of the loss (the core's per-step
@@ -88,11 +91,13 @@ from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.local_params import LOCAL_SCHEMA, SUPERVISOR_VPC_KEYS
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.supervisor import (
+    SOURCE_REGULAR,
     Mode,
     RegularController,
     ResolutionSupervisor,
     SupervisorConfig,
     SupervisorOutput,
+    setpoint_source,
 )
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
@@ -115,15 +120,16 @@ from spiral_avoid.nodes.conversions import (
     parse_vpc_output,
 )
 from spiral_avoid.nodes.input_history import StampedHistory, take_pending
+from spiral_avoid.nodes.naming import status_name
 
 NODE_NAME = "resolution_supervisor"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
-SOURCE_VPC = "vpc"
-SOURCE_REGULAR = "regular"
 WATCHED_NODES = ("feature_ingest", "avoidance_decision", "vpc_controller")
 """The avoidance nodes whose loss makes this node fly regular control (default ``watched_nodes``)."""
 DEFAULT_HEARTBEAT_TIMEOUT_S = 3.5
 """Default ``heartbeat_timeout_s`` (wall s): 3.5 of the nodes' default 1 s ``/diagnostics`` periods."""
+DIAGNOSTICS_DEPTH = 100
+"""Queue depth of the ``/diagnostics`` subscription (shared by every graph of the domain)."""
 LIVENESS_CHECK_S = 0.05
 """Wall period (s) of the heartbeat check between ticks (so a loss is seen while sim time is slow too)."""
 
@@ -218,8 +224,12 @@ class ResolutionSupervisorNode(Node):
         self.attitude_max_age_s = float(local["attitude_max_age_s"])
         self.vpc_output_wait_s = float(local["vpc_output_wait_s"])
         self.yaw_rate_cmd_max = float(local["yaw_rate_cmd_max_radps"])
-        watched = [n.strip().lstrip("/") for n in str(local["watched_nodes"]).split(",") if n.strip()]
+        given = [n.strip() for n in str(local["watched_nodes"]).split(",") if n.strip()]
+        watched = [n.lstrip("/") for n in given]
         self.liveness = NodeLiveness(watched, float(local["heartbeat_timeout_s"]))
+        self._watched_by_status = {status_name(self.get_namespace(), g): w for g, w in zip(given, watched, strict=True)}
+        """Watched node per ``/diagnostics`` status name: resolved in this node's namespace, since the topic
+        is shared by every vehicle of the domain (``uav1/feature_ingest`` is not ``uav2/feature_ingest``)."""
         self._lost_regular: RegularController | None = None
         """Regular control while a watched node is lost in ``avoiding`` mode (altitude and heading of the loss)."""
         self._fallback_since: float | None = None
@@ -263,8 +273,11 @@ class ResolutionSupervisorNode(Node):
         self.health.info(lost_nodes="", regular_fallback_since_s="", regular_fallback_until_s="",
                          regular_fallback_reason="", heartbeat_timeout_s=f"{self.liveness.timeout_s:g}",
                          watched_nodes=",".join(self.liveness.names))
+        # Deep: /diagnostics carries every vehicle's reports (10 Hz heartbeats each), so a shallow queue
+        # would let another graph's statuses push out a watched node's between two callbacks.
         self.diagnostics_sub = self.create_subscription(
-            DiagnosticArray, topics.DIAGNOSTICS.name, self.on_diagnostics, topics.qos_for(topics.DIAGNOSTICS)
+            DiagnosticArray, topics.DIAGNOSTICS.name, self.on_diagnostics,
+            topics.subscription_qos(topics.DIAGNOSTICS, depth=DIAGNOSTICS_DEPTH),
         )
         self.liveness_timer = self.create_timer(
             LIVENESS_CHECK_S, self.on_liveness_check, clock=Clock(clock_type=ClockType.STEADY_TIME)
@@ -324,8 +337,8 @@ class ResolutionSupervisorNode(Node):
         """A watched node's report: its heartbeat (wall clock)."""
         wall = time.monotonic()
         for st in msg.status:
-            name = str(st.name).lstrip("/")
-            if self.liveness.beat(name, wall):
+            name = self._watched_by_status.get(str(st.name).lstrip("/"))
+            if name is not None and self.liveness.beat(name, wall):
                 self.health.count("node_recoveries")
                 self.health.info(lost_nodes=",".join(self.liveness.lost()),
                                  **{f"recovered_{name}_at_s": f"{now_s(self):.3f}"})
@@ -458,7 +471,7 @@ class ResolutionSupervisorNode(Node):
                 vpc_ok=True,
                 psi=psi,
             )
-            source = SOURCE_VPC if res.mode is Mode.AVOIDING and not res.note else SOURCE_REGULAR
+            source = setpoint_source(res.mode, res.note)
         else:
             why = ""
             if sup.mode is Mode.AVOIDING:

@@ -182,7 +182,7 @@ class FoxgloveLive:
         except Exception:
             domain = None  # rclpy's default: ROS_DOMAIN_ID, which run_graph has set
         try:
-            self.attach(domain_id=domain)
+            self.attach(domain_id=domain, namespace=str(getattr(graph.cfg, "namespace", "") or ""))
         except Exception as exc:  # never into the flight loop
             self._attached = True
             self._warn_once("attach", f"cannot start the bridge: {type(exc).__name__}: {exc}")
