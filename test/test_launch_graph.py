@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
 import signal
@@ -116,6 +117,36 @@ def _can_use_fifo() -> bool:
     return subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
 
 
+class GroundStation:
+    """A pymavlink ground station (``udpin``) collecting COLLISION and STATUSTEXT in a thread."""
+
+    def __init__(self) -> None:
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190)
+        self.port = int(self.conn.port.getsockname()[1])
+        self.collisions: list[Any] = []
+        self.texts: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.conn.recv_match(type=["COLLISION", "STATUSTEXT"], blocking=True, timeout=0.2)
+            if msg is None or msg.get_srcComponent() != 191:  # the companion's, routed by the autopilot
+                continue
+            if msg.get_type() == "COLLISION":
+                self.collisions.append(msg)
+            else:
+                self.texts.append(str(msg.text))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.conn.close()
+
+
 @pytest.mark.parametrize(
     "realtime",
     [False, pytest.param(True, marks=pytest.mark.skipif(not _can_use_fifo(), reason="SCHED_FIFO not permitted"))],
@@ -124,9 +155,30 @@ def _can_use_fifo() -> bool:
 def test_the_graph_flies_the_encounter_like_the_in_process_loop(tmp_path: Path, realtime: bool) -> None:
     enc, ref = in_process_reference()
     assert ref.outcome == "successful", ref
-    proc = subprocess.run(
+    gcs = GroundStation()
+    try:
+        proc = run_graph(tmp_path, realtime, gcs.port)
+    finally:
+        gcs.close()
+    check_graph_flight(proc, enc, ref, realtime)
+    # The avoidance was reported to the autopilot, which routed it to the ground station: COLLISION
+    # (threat HIGH) at once and every second while avoiding, then threat NONE; the decision in words.
+    rec = json.loads(proc.stdout.strip().splitlines()[-1])
+    high = [m for m in gcs.collisions if m.threat_level == 2]
+    avoiding_s = rec["k_s_s"] - rec["k_d_s"]
+    assert abs(len(high) - (math.floor(avoiding_s) + 1)) <= 1, (len(high), avoiding_s)
+    assert all(m.action == 2 and m.id == 1 and math.isnan(m.horizontal_minimum_delta) for m in high)
+    assert gcs.collisions[-1].threat_level == 0 and gcs.collisions[-1].action == 0
+    assert f"Avoiding: {rec['decision']['branch']}" in gcs.texts, gcs.texts
+    assert gcs.texts[-1] == "Traffic avoided, regular flight", gcs.texts
+
+
+def run_graph(tmp_path: Path, realtime: bool, gcs_port: int) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
         launcher(
             *(["--realtime"] if realtime else []),
+            "--gcs-port",
+            str(gcs_port),
             "--encounter",
             KIND,
             "--seed",
@@ -144,6 +196,10 @@ def test_the_graph_flies_the_encounter_like_the_in_process_loop(tmp_path: Path, 
         env=env(),
         cwd=ROOT,
     )
+
+
+def check_graph_flight(proc: subprocess.CompletedProcess[str], enc: Any, ref: Any, realtime: bool) -> None:
+    """The launcher's outcome record agrees with the in-process loop's (see the module docstring)."""
     assert proc.stdout.strip(), proc.stderr
     rec = json.loads(proc.stdout.strip().splitlines()[-1])
     context = f"graph: {json.dumps({k: rec[k] for k in ('status', 'sim', 'log_dir')})}\nstderr:\n{proc.stderr[-3000:]}"

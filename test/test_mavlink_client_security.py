@@ -132,10 +132,12 @@ class RecordingAutopilot(OffboardAutopilot):
         self.setpoint_times: list[float] = []
         self._rec_lock = threading.Lock()
 
-    def on_setpoint(self, t: float, thrust_n: float, yaw_rate: float) -> bool:
+    def on_setpoint(
+        self, t: float, thrust_n: float, yaw_rate: float, *, attitude: tuple[float, float] | None = None
+    ) -> bool:
         with self._rec_lock:
             self.setpoint_times.append(t)
-        return super().on_setpoint(t, thrust_n, yaw_rate)
+        return super().on_setpoint(t, thrust_n, yaw_rate, attitude=attitude)
 
 
 class Rig:

@@ -33,10 +33,12 @@ def one(data: bytes, stats: DecodeStats | None = None) -> object:
     return msgs[0]
 
 
-def raw_set_attitude_target(thrust: float, yaw_rate: float, type_mask: int = SETPOINT_TYPE_MASK) -> bytes:
+def raw_set_attitude_target(
+    thrust: float, yaw_rate: float, type_mask: int = SETPOINT_TYPE_MASK, q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
+) -> bytes:
     """A SET_ATTITUDE_TARGET packed by pymavlink itself, bypassing our encoder's checks."""
     mav = mavlink2.MAVLink(None, srcSystem=42, srcComponent=191)
-    msg = mav.set_attitude_target_encode(0, 1, 1, type_mask, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, yaw_rate, thrust)
+    msg = mav.set_attitude_target_encode(0, 1, 1, type_mask, list(q), 0.0, 0.0, yaw_rate, thrust)
     return bytes(msg.pack(mav))
 
 
@@ -61,16 +63,64 @@ def test_set_attitude_target_round_trip(thrust_n: float, yaw_rate: float) -> Non
 
 
 def test_set_attitude_target_type_mask_bits_exact() -> None:
+    """Attitude, yaw rate and throttle in use, roll and pitch rates ignored: what PX4 and ArduPilot fly."""
     sp = decode_set_attitude_target(one(MavlinkEncoder(1, 191).set_attitude_target(6.5, 0.1, 0)))
     assert isinstance(sp, AttitudeSetpoint)
-    assert sp.type_mask == 0b1000_0011 == 131
+    assert sp.type_mask == 0b0000_0011 == 3
     assert sp.type_mask == (
         mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
         | mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-        | mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
     )
-    assert not sp.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
-    assert not sp.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+    for used in ("BODY_YAW_RATE", "THROTTLE", "ATTITUDE"):
+        assert not sp.type_mask & getattr(mavlink2, f"ATTITUDE_TARGET_TYPEMASK_{used}_IGNORE"), used
+    assert sp.kind == "attitude"
+    # ArduPilot Copter's condition (GCS_Mavlink.cpp): bits 6 and 7 clear, bit 2 clear for the yaw rate
+    assert sp.type_mask & ((1 << 7) | (1 << 6) | (1 << 2)) == 0
+
+
+@pytest.mark.parametrize(
+    ("roll", "pitch", "yaw"),
+    [(0.0, 0.0, 0.0), (0.1, -0.2, 1.0), (-0.349, 0.349, -3.0), (0.05, 0.0, math.pi - 1e-3)],
+)
+def test_set_attitude_target_carries_the_attitude(roll: float, pitch: float, yaw: float) -> None:
+    frame = MavlinkEncoder(1, 191).set_attitude_target(6.5, 0.1, 0, roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw)
+    msg = one(frame)
+    w, x, y, z = msg.q
+    assert math.isclose(w * w + x * x + y * y + z * z, 1.0, rel_tol=1e-6)
+    sp = decode_set_attitude_target(msg)
+    assert isinstance(sp, AttitudeSetpoint)
+    assert (sp.roll_rad, sp.pitch_rad) == (pytest.approx(roll, abs=1e-6), pytest.approx(pitch, abs=1e-6))
+    assert math.remainder(sp.yaw_rad - yaw, 2.0 * math.pi) == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("type_mask", "kind"),
+    [
+        (codec.SETPOINT_TYPE_MASK, "attitude"),
+        (0, "attitude"),  # attitude and all rates: PX4 takes the attitude branch
+        (codec.SETPOINT_TYPE_MASK | 4 | 64, "attitude"),  # yaw rate and throttle ignored: still an attitude setpoint
+        (128, "body_rate"),  # attitude ignored, all three rates in use
+        (128 | 4, "body_rate"),  # roll and pitch rates in use suffice
+        (codec.LEGACY_TYPE_MASK, "none"),  # 131: PX4 publishes nothing
+        (128 | 1, "none"),  # only the pitch rate: nothing
+        (128 | 2 | 4, "none"),
+        (0xFF, "none"),
+    ],
+)
+def test_setpoint_kind_follows_px4(type_mask: int, kind: str) -> None:
+    """``mavlink_receiver.cpp``: attitude if not ATTITUDE_IGNORE, else body rates if roll and pitch rates."""
+    assert codec.setpoint_kind(type_mask) == kind
+
+
+@pytest.mark.parametrize(
+    ("q", "fragment"),
+    [((0.0, 0.0, 0.0, 0.0), "norm"), ((2.0, 0.0, 0.0, 0.0), "norm"), ((math.nan, 0.0, 0.0, 1.0), "non-finite")],
+)
+def test_bad_attitude_quaternions_are_rejected(q: tuple[float, ...], fragment: str) -> None:
+    result = decode_set_attitude_target(one(raw_set_attitude_target(0.5, 0.1, q=q)))
+    assert isinstance(result, DecodeError) and fragment in result.reason
+    # with the attitude ignored, the quaternion is not looked at
+    assert isinstance(decode_set_attitude_target(one(raw_set_attitude_target(0.5, 0.1, 131, q=q))), AttitudeSetpoint)
 
 
 def test_hover_thrust_is_about_half_and_thrust_is_clamped() -> None:
@@ -97,21 +147,6 @@ def test_non_finite_setpoints_are_rejected_not_raised(thrust: float, yaw_rate: f
     assert isinstance(result, DecodeError)
     assert result.msg_type == "SET_ATTITUDE_TARGET"
     assert "non-finite" in result.reason
-
-
-@pytest.mark.parametrize(
-    ("type_mask", "fragment"),
-    [
-        (0, "attitude"),  # attitude + rates: not this link's setpoint
-        (SETPOINT_TYPE_MASK | 4, "yaw rate"),  # yaw rate ignored
-        (SETPOINT_TYPE_MASK | 64, "throttle"),  # throttle ignored
-        (SETPOINT_TYPE_MASK & ~1, "roll/pitch"),  # roll rate commanded
-    ],
-)
-def test_unsupported_type_masks_are_rejected(type_mask: int, fragment: str) -> None:
-    result = decode_set_attitude_target(one(raw_set_attitude_target(0.5, 0.1, type_mask)))
-    assert isinstance(result, DecodeError)
-    assert fragment in result.reason
 
 
 def test_out_of_range_thrust_and_wrong_types_are_rejected() -> None:

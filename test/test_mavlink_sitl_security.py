@@ -109,8 +109,10 @@ class RecordingAutopilot(OffboardAutopilot):
         self.accepted_t: list[float] = []
         self._rec = threading.Lock()
 
-    def on_setpoint(self, t: float, thrust_n: float, yaw_rate: float) -> bool:
-        ok = super().on_setpoint(t, thrust_n, yaw_rate)
+    def on_setpoint(
+        self, t: float, thrust_n: float, yaw_rate: float, *, attitude: tuple[float, float] | None = None
+    ) -> bool:
+        ok = super().on_setpoint(t, thrust_n, yaw_rate, attitude=attitude)
         if ok:
             with self._rec:
                 self.accepted_t.append(t)
@@ -373,13 +375,19 @@ def test_extreme_and_non_finite_setpoints_are_refused_or_limited(rig: Rig) -> No
     def raw(thrust: float, yaw: float, mask: int = SETPOINT_TYPE_MASK) -> bytes:
         return bytes(mav.set_attitude_target_encode(0, 1, 1, mask, [1, 0, 0, 0], 0, 0, yaw, thrust).pack(mav))
 
+    # refused: non-finite or out-of-range values, and masks PX4 would fly but this vehicle cannot
+    # (yaw rate ignored, throttle ignored, thrust_body, body rates)
     refused = [raw(math.nan, 0.0), raw(0.5, math.inf), raw(0.5, -math.nan), raw(math.inf, 0.0), raw(1.5, 0.0),
-               raw(-0.1, 0.0), raw(3.4e38, 0.0), raw(0.5, 0.0, 0), raw(0.5, 0.0, 7), raw(0.5, 0.0, 135),
-               raw(0.5, 0.0, SETPOINT_TYPE_MASK | 8), raw(0.5, 0.0, SETPOINT_TYPE_MASK | 64), raw(0.5, 0.0, 255)]
-    for frame in refused:
+               raw(-0.1, 0.0), raw(3.4e38, 0.0), raw(0.5, 0.0, 7), raw(0.5, 0.0, SETPOINT_TYPE_MASK | 64),
+               raw(0.5, 0.0, SETPOINT_TYPE_MASK | 32), raw(0.5, 0.0, 128)]
+    # ignored as PX4 ignores them (attitude and a roll or pitch rate ignored: no setpoint at all)
+    ignored = [raw(0.5, 0.0, 131), raw(0.5, 0.0, 135), raw(0.5, 0.0, 255)]
+    for frame in refused + ignored:
         rig.bridge.send(frame, rig.offboard_port)
-    assert rig.pump(0.3, stream=False, until=lambda: rig.server.stats.rejected.get("bad_setpoint", 0) >= 13)
+    assert rig.pump(0.3, stream=False, until=lambda: rig.server.stats.setpoints_ignored >= len(ignored)
+                    and rig.server.stats.rejected.get("bad_setpoint", 0) >= len(refused))
     assert rig.server.stats.rejected["bad_setpoint"] == len(refused) == rig.server.stats.setpoints_rejected
+    assert rig.server.stats.rejected["setpoint_ignored"] == len(ignored) == rig.server.stats.setpoints_ignored
     assert rig.vehicle.flown_values == {FLOWN_LEGIT}
     # a legitimate sender's absurd yaw rates fly as the vehicle's limit (PX4 MC_YAWRATE_MAX), never more
     limit = MC_YAWRATE_MAX_RADPS

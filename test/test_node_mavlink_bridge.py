@@ -21,6 +21,8 @@ from node_harness import Harness, counter, node_status, sim_time_overrides, stam
 from sensor_msgs.msg import Imu, JointState
 from test_mavlink_client_security import Forger, autopilot_heartbeat, forged_telemetry, fuzz_datagrams
 
+from spiral_avoid.core.params import load_params
+from spiral_avoid.core.velocity_hold import VelocityHold, VelocityHoldConfig
 from spiral_avoid.mavlink.autopilot import OffboardAutopilot
 from spiral_avoid.mavlink.codec import (
     MAV_CMD_COMPONENT_ARM_DISARM,
@@ -49,13 +51,17 @@ class RecordingAutopilot(OffboardAutopilot):
     def __init__(self) -> None:
         super().__init__()
         self.received: list[tuple[float, float, float]] = []
+        self.attitudes: list[tuple[float, float] | None] = []
         self.commands: list[tuple[float, int, int]] = []
         self._rec_lock = threading.Lock()
 
-    def on_setpoint(self, t: float, thrust_n: float, yaw_rate: float) -> bool:
+    def on_setpoint(
+        self, t: float, thrust_n: float, yaw_rate: float, *, attitude: tuple[float, float] | None = None
+    ) -> bool:
         with self._rec_lock:
             self.received.append((t, thrust_n, yaw_rate))
-        return super().on_setpoint(t, thrust_n, yaw_rate)
+            self.attitudes.append(attitude)
+        return super().on_setpoint(t, thrust_n, yaw_rate, attitude=attitude)
 
     def on_command_long(self, t: float, msg: CommandLong, *args: Any, **kwargs: Any) -> Any:
         with self._rec_lock:
@@ -84,7 +90,9 @@ class FixedVehicle:
     def telemetry(self) -> tuple[float, ...]:
         return (ROLL, PITCH, YAW, *RATES, *POS, *VEL)
 
-    def apply_setpoint(self, thrust_n: float | None, yaw_rate: float | None) -> None:
+    def apply_setpoint(
+        self, thrust_n: float | None, yaw_rate: float | None, attitude: tuple[float, float] | None = None
+    ) -> None:
         pass
 
 
@@ -230,6 +238,25 @@ def test_setpoint_on_the_wire_decodes_to_the_command_and_stale_ones_are_never_se
     assert r.h.spin_until(lambda: bool(sent(r, 6.6, -0.05)), 2.0)
 
 
+def test_every_setpoint_carries_the_velocity_hold_attitude(rig: Rig) -> None:
+    """Stock PX4 flies an attitude setpoint: roll and pitch are the velocity loop's, run by the bridge on
+    the telemetry. Outside OFFBOARD it restarts from the attitude flown, so with a vehicle frozen in one
+    state every setpoint carries one step of the loop from that attitude."""
+    r = rig
+    assert r.advance(2.0, until=lambda: len(r.autopilot.snapshot()) >= 10)  # the link is up
+    r.publish_setpoint(r.h.sim_time, 6.3, 0.1)
+    assert r.h.spin_until(lambda: bool(sent(r, 6.3, 0.1)), 2.0)
+    hold = VelocityHold(VelocityHoldConfig.from_params(load_params()["quadrotor_sim"]))
+    hold.engage(VEL[0], VEL[1], YAW, ROLL, PITCH)
+    want = hold.command(VEL[0], VEL[1], YAW, r.bridge.period_s)
+    with r.autopilot._rec_lock:
+        flown = [a for a in r.autopilot.attitudes if a is not None]
+    assert flown and len(flown) == len(r.autopilot.attitudes)
+    for roll, pitch in flown[-5:]:
+        assert (roll, pitch) == (pytest.approx(want[0], abs=1e-5), pytest.approx(want[1], abs=1e-5))
+    assert abs(want[0] - ROLL) + abs(want[1] - PITCH) > 1e-3  # the loop acts: the speed is off v
+
+
 def rotation_zyx(roll: float, pitch: float, yaw: float) -> np.ndarray:
     cr, sr, cp, sp, cy, sy = (
         math.cos(roll),
@@ -264,7 +291,7 @@ def test_attitude_and_local_position_become_ros_messages_stamped_with_time_boot_
     assert math.isclose(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w, 1.0, rel_tol=1e-9)
     # Body FRD -> NED, ZYX: R = Rz(yaw) Ry(pitch) Rx(roll) (the MAVLink floats are float32).
     assert np.allclose(quat_matrix(q.x, q.y, q.z, q.w), rotation_zyx(ROLL, PITCH, YAW), atol=1e-6)
-    assert att.header.frame_id == "base_link"
+    assert att.header.frame_id == "base_link_frd"
     av = att.angular_velocity
     assert (av.x, av.y, av.z) == pytest.approx(RATES, abs=1e-6)
     assert att.linear_acceleration_covariance[0] == -1.0
@@ -274,10 +301,10 @@ def test_attitude_and_local_position_become_ros_messages_stamped_with_time_boot_
     assert all(abs(s * 1000.0 - round(s * 1000.0)) < 1e-6 for s in stamps)
     assert stamps[-1] >= r.h.sim_time - 2 * T_S
     vel = r.velocities[-1]
-    assert vel.header.frame_id == "ned"
+    assert vel.header.frame_id == "odom_ned"
     assert (vel.twist.linear.x, vel.twist.linear.y, vel.twist.linear.z) == pytest.approx(VEL, abs=1e-6)
     pose = r.poses[-1]
-    assert pose.header.frame_id == "ned"
+    assert pose.header.frame_id == "odom_ned"
     assert (pose.pose.position.x, pose.pose.position.y, pose.pose.position.z) == pytest.approx(POS, abs=1e-5)
     assert (pose.pose.orientation.x, pose.pose.orientation.w) == pytest.approx((q.x, q.w), abs=1e-9)
 

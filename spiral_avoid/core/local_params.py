@@ -18,6 +18,7 @@ from pathlib import Path
 import yaml
 
 from spiral_avoid.core.params import COMMON, SCHEMA, ParamSpec
+from spiral_avoid.core.velocity_hold import VELOCITY_HOLD_KEYS
 
 DIAGNOSTICS_PERIOD = ParamSpec("float", 0.01, 60.0, "s", "period of /diagnostics (wall clock)")
 
@@ -42,6 +43,10 @@ REGULAR_CONTROL: dict[str, ParamSpec] = {
     **{k: SCHEMA["resolution_supervisor"][k] for k in REGULAR_SUPERVISOR_KEYS},
     **{k: SCHEMA["vpc_controller"][k] for k in REGULAR_VPC_KEYS},
 }
+
+VELOCITY_HOLD: dict[str, ParamSpec] = {k: SCHEMA["quadrotor_sim"][k] for k in VELOCITY_HOLD_KEYS}
+"""The velocity-holding loop's gains (the plant's keys, same names and specs), declared by the bridge,
+which flies that loop on the autopilot's telemetry (:mod:`spiral_avoid.core.velocity_hold`)."""
 
 
 def _port(doc: str) -> ParamSpec:
@@ -70,6 +75,10 @@ SIGNING_LINK_IDS = {"mavlink_bridge": 1, "offboard": 2, "gcs": 3}
 LOCAL_SCHEMA: dict[str, dict[str, ParamSpec]] = {
     "feature_ingest": {
         "attitude_max_age_s": ParamSpec("float", 0.0, 10.0, "s", "max |attitude stamp - bearing stamp| for pairing"),
+        "attitude_wait_s": ParamSpec(
+            "float", 0.0, 1.0, "s",
+            "wall time a bearing waits for the attitude of its own instant before the nearest older one is used",
+        ),
         "bearing_max_age_s": ParamSpec("float", 0.0, 60.0, "s", "bearings older than this (node clock) are stale"),
         "camera_mount_rpy_rad": ParamSpec(
             "float_list", -math.pi, math.pi, "rad", "camera->body mount roll, pitch, yaw", True, 3
@@ -116,6 +125,11 @@ LOCAL_SCHEMA: dict[str, dict[str, ParamSpec]] = {
     "mavlink_bridge": {
         **COMMON,
         **REGULAR_CONTROL,
+        **VELOCITY_HOLD,
+        "telemetry_max_age_s": ParamSpec(
+            "float", 0.0, 10.0, "s",
+            "no setpoint is sent on ATTITUDE or LOCAL_POSITION_NED older than this: its attitude would be a guess",
+        ),
         "listen_host": ParamSpec("str", doc="address the offboard client binds"),
         "listen_port": _port("UDP port the autopilot sends to (PX4 SITL: 14540; 0 = ephemeral)"),
         "target_system": ParamSpec("int", 1, 255, "", "MAVLink system id of the autopilot"),

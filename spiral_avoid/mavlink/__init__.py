@@ -26,8 +26,10 @@ from spiral_avoid.mavlink.client import (
 )
 from spiral_avoid.mavlink.codec import (
     DEFAULT_THRUST_FULL_SCALE_N,
+    LEGACY_TYPE_MASK,
     PX4_MODES,
     SETPOINT_TYPE_MASK,
+    Collision,
     DatagramDecoder,
     DecodeError,
     DecodeStats,
@@ -35,15 +37,18 @@ from spiral_avoid.mavlink.codec import (
     decode_datagram,
     decode_message,
     decode_set_attitude_target,
+    setpoint_kind,
 )
 from spiral_avoid.mavlink.sitl import SitlMavlinkServer, VehicleLike
 
 __all__ = [
     "DEFAULT_THRUST_FULL_SCALE_N",
+    "LEGACY_TYPE_MASK",
     "PX4_MODES",
     "SETPOINT_TYPE_MASK",
     "AckFields",
     "AutopilotEvent",
+    "Collision",
     "DatagramDecoder",
     "DecodeError",
     "DecodeStats",
@@ -63,4 +68,5 @@ __all__ = [
     "decode_message",
     "decode_set_attitude_target",
     "run_offboard_handshake",
+    "setpoint_kind",
 ]

@@ -3,7 +3,7 @@
 Rules modelled (PX4 commander behaviour, reduced to the three modes this project flies):
 
 * Modes: ``POSCTL`` (start-up; the vehicle's own position/hover hold), ``OFFBOARD`` (the external
-  yaw-rate + thrust setpoint flies) and ``HOLD`` (PX4 AUTO_LOITER: hover at the current altitude,
+  attitude + yaw-rate + thrust setpoint flies) and ``HOLD`` (PX4 AUTO_LOITER: hover at the current altitude,
   heading held). ``active_setpoint`` is ``None`` whenever the vehicle's own controller flies.
 * Offboard "proof of life": a setpoint stream counts as present only when consecutive setpoints are
   less than ``1 / min_stream_rate_hz`` apart (> 2 Hz) and it has lasted ``min_stream_s`` (1 s).
@@ -130,6 +130,7 @@ class OffboardAutopilot:
         self._last_sp_t: float | None = None
         self._stream_start_t: float | None = None
         self._setpoint: tuple[float, float] | None = None
+        self._attitude: tuple[float, float] | None = None
         self._events: list[AutopilotEvent] = []
         self.failsafe_t: float | None = None
         """Time of the last offboard-loss failsafe."""
@@ -161,6 +162,11 @@ class OffboardAutopilot:
     def last_setpoint(self) -> tuple[float, float] | None:
         """The last valid ``(thrust_n, yaw_rate)`` received, whether or not it is flying."""
         return self._setpoint
+
+    @property
+    def last_attitude(self) -> tuple[float, float] | None:
+        """``(roll, pitch)`` rad of the last valid setpoint (None: it left them to the vehicle)."""
+        return self._attitude
 
     @property
     def landed(self) -> bool:
@@ -206,9 +212,14 @@ class OffboardAutopilot:
         return base_mode, px4.custom_mode, status
 
     # --- inputs ------------------------------------------------------------------------------
-    def on_setpoint(self, t: float, thrust_n: float, yaw_rate: float) -> bool:
-        """A setpoint arrived at ``t``. Non-finite ones are ignored (return False); the yaw rate is limited."""
-        if not (math.isfinite(t) and math.isfinite(thrust_n) and math.isfinite(yaw_rate)) or thrust_n < 0.0:
+    def on_setpoint(
+        self, t: float, thrust_n: float, yaw_rate: float, *, attitude: tuple[float, float] | None = None
+    ) -> bool:
+        """A setpoint arrived at ``t``: thrust N, yaw rate rad/s and ``attitude`` = ``(roll, pitch)`` rad
+        (None: the vehicle holds its velocity itself). Non-finite ones are ignored (return False); the
+        yaw rate is limited."""
+        values = (t, thrust_n, yaw_rate, *(attitude or ()))
+        if not all(math.isfinite(v) for v in values) or thrust_n < 0.0:
             self.setpoints_rejected += 1
             self._count("bad_setpoint")
             return False
@@ -226,6 +237,7 @@ class OffboardAutopilot:
             self._stream_start_t = t
         self._last_sp_t = t
         self._setpoint = (float(thrust_n), float(yaw_rate))
+        self._attitude = None if attitude is None else (float(attitude[0]), float(attitude[1]))
         self.setpoints_accepted += 1
         return True
 

@@ -360,6 +360,7 @@ class OffboardClient:
         self._state = LinkState.WAITING
         self._last_hb_t: float | None = None
         self._confirmation: dict[int, int] = {}
+        self._text_id = 0
         self._acks: dict[int, AckRecord] = {}
         self.statustexts: deque[StatusRecord] = deque(maxlen=64)
         """The most recent whole STATUSTEXTs, with their receive times."""
@@ -602,17 +603,26 @@ class OffboardClient:
         return SendResult.SENT
 
     def send_setpoint(
-        self, thrust_n: float, yaw_rate_radps: float, stamp_s: float, now: float | None = None
+        self,
+        thrust_n: float,
+        yaw_rate_radps: float,
+        stamp_s: float,
+        now: float | None = None,
+        *,
+        attitude: tuple[float, float, float] | None = None,
     ) -> SendResult:
-        """Send one yaw-rate + thrust setpoint unless it is stale, invalid or there is no link.
+        """Send one attitude + yaw-rate + thrust setpoint unless it is stale, invalid or there is no link.
 
         ``stamp_s`` is when the controller computed the command and ``now`` the current time, on the
         same clock (default: the client's clock). The MAVLink ``time_boot_ms`` always comes from the
-        client's own clock.
+        client's own clock. ``attitude`` = ``(roll, pitch, yaw)`` rad (FRD w.r.t. NED, see
+        :mod:`spiral_avoid.mavlink.codec`); None: level at the heading of the latest ATTITUDE (0 without one).
         """
         if now is None:
             now = self._clock()
-        if not all(math.isfinite(v) for v in (thrust_n, yaw_rate_radps, stamp_s, now)):
+        if attitude is None:
+            attitude = (0.0, 0.0, 0.0 if self.attitude is None else float(self.attitude.yaw))
+        if not all(math.isfinite(v) for v in (thrust_n, yaw_rate_radps, stamp_s, now, *attitude)):
             self.stats.dropped_invalid += 1
             return SendResult.INVALID
         age = now - stamp_s
@@ -632,11 +642,32 @@ class OffboardClient:
                 self.time_boot_ms(),
                 self.target_system,
                 self.target_component,
+                roll_rad=attitude[0],
+                pitch_rad=attitude[1],
+                yaw_rad=attitude[2],
                 thrust_full_scale_n=self.thrust_full_scale_n,
             )
         )
         if result is SendResult.SENT:
             self.stats.sent += 1
+        return result
+
+    def send_collision(self, *, threat_id: int, action: int, threat_level: int) -> SendResult:
+        """COLLISION (247) to the autopilot (which routes it to the ground station); distances and
+        times unknown (NaN): the camera gives a bearing only."""
+        if self._peer is None or self._closed:
+            return SendResult.NO_LINK
+        return self._send(self._encoder.collision(threat_id=threat_id, action=action, threat_level=threat_level))
+
+    def send_statustext(self, severity: int, text: str) -> SendResult:
+        """STATUSTEXT (MAV_SEVERITY_*, chunked past 50 characters) to the autopilot and, routed, the GCS."""
+        if self._peer is None or self._closed:
+            return SendResult.NO_LINK
+        self._text_id = self._text_id % 0xFFFF + 1
+        result = SendResult.SENT
+        for frame in self._encoder.statustext(severity, text, chunk_id=self._text_id):
+            sent = self._send(frame)
+            result = sent if sent is not SendResult.SENT else result
         return result
 
     def _next_confirmation(self, command: int, retry: bool) -> int:
@@ -795,9 +826,12 @@ class OffboardHandshake:
             else:
                 self._issue(now, state)
 
-    def step(self, now: float, thrust_n: float, yaw_rate_radps: float) -> HandshakeStatus:
-        """Send the setpoint (stamped ``now``) and advance the handshake."""
-        sent = self.client.send_setpoint(thrust_n, yaw_rate_radps, now, now)
+    def step(
+        self, now: float, thrust_n: float, yaw_rate_radps: float, attitude: tuple[float, float, float] | None = None
+    ) -> HandshakeStatus:
+        """Send the setpoint (stamped ``now``; ``attitude`` as :meth:`OffboardClient.send_setpoint`) and
+        advance the handshake."""
+        sent = self.client.send_setpoint(thrust_n, yaw_rate_radps, now, now, attitude=attitude)
         if self._t0 is None and sent is SendResult.SENT:
             self._t0 = now  # the stream PX4 counts starts with the first setpoint that went out
         state = self._status.state

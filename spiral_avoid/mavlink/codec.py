@@ -17,19 +17,29 @@ for why the decoder verifies signatures itself instead of through pymavlink.
 Setpoint convention (``SET_ATTITUDE_TARGET``)
 ---------------------------------------------
 The avoidance controller commands a collective thrust ``F`` [N] and a body yaw rate ``Omega``
-[rad/s, body FRD z axis, positive = nose right]. On the wire:
+[rad/s, body FRD z axis, positive = nose right]; roll and pitch come from the velocity-holding
+loop (:class:`~spiral_avoid.core.velocity_hold.VelocityHold`). On the wire, an *attitude*
+setpoint, the one stock autopilots fly:
 
+* ``type_mask = BODY_ROLL_RATE_IGNORE | BODY_PITCH_RATE_IGNORE`` (= 3, :data:`SETPOINT_TYPE_MASK`):
+  attitude, yaw rate and throttle in use;
+* ``q`` = the ZYX Euler attitude ``(roll, pitch, yaw)`` (FRD body w.r.t. NED, ``w, x, y, z``), the
+  yaw being where the heading should be by the next setpoint;
 * ``body_yaw_rate = Omega``;
 * ``thrust = clamp(F / thrust_full_scale_n, 0, 1)`` (default full scale 13.0 N, so the 0.66 kg
-  vehicle's ~6.47 N hover is ~0.5);
-* ``type_mask = BODY_ROLL_RATE_IGNORE | BODY_PITCH_RATE_IGNORE | ATTITUDE_IGNORE`` (= 131): roll and
-  pitch are not commanded: they are flown by the vehicle's own velocity-holding outer loop, as in a
-  rate/thrust offboard set-up where the autopilot keeps the horizontal velocity.
+  vehicle's ~6.47 N hover is ~0.5).
 
-Real PX4 (``mavlink_receiver.cpp``) only acts on ``SET_ATTITUDE_TARGET`` when the attitude is given,
-or when *both* roll and pitch rates are given; with mask 131 it publishes nothing. This type mask is
-therefore the contract between this package's client and its own SITL autopilot
-(:mod:`spiral_avoid.mavlink.autopilot`), not something stock PX4 flies.
+Stock PX4 (``src/modules/mavlink/mavlink_receiver.cpp``,
+``MavlinkReceiver::handle_message_set_attitude_target``) publishes an attitude setpoint whenever
+``ATTITUDE_IGNORE`` is clear, with ``q_d`` from ``q``, ``yaw_sp_move_rate = body_yaw_rate`` unless
+``BODY_YAW_RATE_IGNORE`` is set and the thrust from ``thrust`` unless ``THROTTLE_IGNORE``; with the
+attitude ignored it publishes body rates only if *both* roll and pitch rates are in use, and
+otherwise nothing (no setpoint, no offboard proof of life): the project's former mask 131
+(:data:`LEGACY_TYPE_MASK`) is such a message. ArduPilot Copter (``ArduCopter/GCS_Mavlink.cpp``,
+``MAVLINK_MSG_ID_SET_ATTITUDE_TARGET`` in GUIDED / GUIDED_NOGPS) requires attitude and throttle in
+use (bits 7 and 6 clear) and takes ``body_yaw_rate`` when bit 2 is clear; its ``thrust`` is a climb
+rate unless ``GUID_OPTIONS`` bit 3 ("SetAttitudeTarget interprets Thrust As Thrust") is set.
+:func:`setpoint_kind` classifies a mask as PX4 does.
 """
 
 from __future__ import annotations
@@ -37,10 +47,11 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import Any, Final, Literal
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from spiral_avoid.core.geometry import euler_from_quaternion, quaternion_from_euler
 from spiral_avoid.mavlink.signing import SignatureCheck, SigningConfig, SigningState
 
 MavMessage = Any
@@ -53,8 +64,12 @@ IGNORE_BODY_YAW_RATE: Final[int] = int(mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YA
 THRUST_BODY_SET: Final[int] = 32  # ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET (newer common.xml than pymavlink's)
 IGNORE_THROTTLE: Final[int] = int(mavlink2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE)  # 64
 IGNORE_ATTITUDE: Final[int] = int(mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)  # 128
-SETPOINT_TYPE_MASK: Final[int] = IGNORE_BODY_ROLL_RATE | IGNORE_BODY_PITCH_RATE | IGNORE_ATTITUDE
-"""The only mask this link sends and accepts: yaw rate + collective thrust (131)."""
+SETPOINT_TYPE_MASK: Final[int] = IGNORE_BODY_ROLL_RATE | IGNORE_BODY_PITCH_RATE
+"""The mask this link sends: attitude + yaw rate + collective thrust (3), flown by stock PX4 and ArduPilot."""
+LEGACY_TYPE_MASK: Final[int] = IGNORE_BODY_ROLL_RATE | IGNORE_BODY_PITCH_RATE | IGNORE_ATTITUDE
+"""Yaw rate + thrust with attitude ignored (131): what this project sent before; PX4 flies nothing with it."""
+QUATERNION_NORM_TOLERANCE: Final[float] = 1e-2
+"""An attitude quaternion whose norm is further than this from 1 is refused (PX4 would use it as is)."""
 
 DEFAULT_THRUST_FULL_SCALE_N: Final[float] = 13.0
 """Thrust [N] that maps to a normalised ``thrust`` of 1.0."""
@@ -94,6 +109,14 @@ MAV_SEVERITY_CRITICAL: Final[int] = int(mavlink2.MAV_SEVERITY_CRITICAL)
 MAV_SEVERITY_WARNING: Final[int] = int(mavlink2.MAV_SEVERITY_WARNING)
 MAV_SEVERITY_NOTICE: Final[int] = int(mavlink2.MAV_SEVERITY_NOTICE)
 MAV_SEVERITY_INFO: Final[int] = int(mavlink2.MAV_SEVERITY_INFO)
+
+# --- COLLISION (id 247) -------------------------------------------------------------------------
+MSG_ID_COLLISION: Final[int] = int(mavlink2.MAVLINK_MSG_ID_COLLISION)
+MAV_COLLISION_SRC_ADSB: Final[int] = int(mavlink2.MAV_COLLISION_SRC_ADSB)
+MAV_COLLISION_ACTION_NONE: Final[int] = int(mavlink2.MAV_COLLISION_ACTION_NONE)
+MAV_COLLISION_ACTION_ASCEND_OR_DESCEND: Final[int] = int(mavlink2.MAV_COLLISION_ACTION_ASCEND_OR_DESCEND)
+MAV_COLLISION_THREAT_LEVEL_NONE: Final[int] = int(mavlink2.MAV_COLLISION_THREAT_LEVEL_NONE)
+MAV_COLLISION_THREAT_LEVEL_HIGH: Final[int] = int(mavlink2.MAV_COLLISION_THREAT_LEVEL_HIGH)
 
 STATUSTEXT_CHUNK_LEN: Final[int] = 50
 # --- ground-station services (parameter protocol, message requests, status streams) ------------
@@ -217,9 +240,23 @@ class DecodeError:
     reason: str
 
 
+SetpointKind = Literal["attitude", "body_rate", "none"]
+
+
+def setpoint_kind(type_mask: int) -> SetpointKind:
+    """What stock PX4 makes of a SET_ATTITUDE_TARGET type mask (``mavlink_receiver.cpp``): an attitude
+    setpoint when the attitude is in use, body rates when both roll and pitch rates are, else nothing."""
+    if not type_mask & IGNORE_ATTITUDE:
+        return "attitude"
+    if not type_mask & (IGNORE_BODY_ROLL_RATE | IGNORE_BODY_PITCH_RATE):
+        return "body_rate"
+    return "none"
+
+
 @dataclass(frozen=True, slots=True)
 class AttitudeSetpoint:
-    """A decoded yaw-rate + thrust SET_ATTITUDE_TARGET."""
+    """A decoded SET_ATTITUDE_TARGET: thrust (N and normalised), body yaw rate (rad/s, FRD) and the
+    attitude of ``q`` as ZYX Euler angles (rad, FRD w.r.t. NED; zeros when ``q`` is ignored)."""
 
     thrust_n: float
     yaw_rate_radps: float
@@ -230,6 +267,14 @@ class AttitudeSetpoint:
     type_mask: int
     src_system: int = 0
     src_component: int = 0
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+    @property
+    def kind(self) -> SetpointKind:
+        """PX4's reading of the mask (:func:`setpoint_kind`)."""
+        return setpoint_kind(self.type_mask)
 
 
 @dataclass(frozen=True, slots=True)
@@ -313,6 +358,22 @@ class StatusText:
 
 
 @dataclass(frozen=True, slots=True)
+class Collision:
+    """A COLLISION report: MAV_COLLISION_* ``src``/``action``/``threat_level``, threat ``id``; the
+    times (s) and distances (m) are NaN when unknown (a bearing-only sensor knows none of them)."""
+
+    src: int
+    id: int
+    action: int
+    threat_level: int
+    time_to_minimum_delta_s: float
+    altitude_minimum_delta_m: float
+    horizontal_minimum_delta_m: float
+    src_system: int = 0
+    src_component: int = 0
+
+
+@dataclass(frozen=True, slots=True)
 class ParamRequestList:
     target_system: int
     target_component: int
@@ -358,7 +419,7 @@ class ParamValue:
 
 Decoded = (
     AttitudeSetpoint | Heartbeat | Attitude | LocalPosition | CommandLong | SetMode | CommandAck | StatusText
-    | ParamRequestList | ParamRequestRead | ParamSet | ParamValue
+    | Collision | ParamRequestList | ParamRequestRead | ParamSet | ParamValue
 )
 
 
@@ -398,10 +459,11 @@ def _type_is(msg: MavMessage, expected: str) -> DecodeError | None:
 def decode_set_attitude_target(
     msg: MavMessage, *, thrust_full_scale_n: float = DEFAULT_THRUST_FULL_SCALE_N
 ) -> AttitudeSetpoint | DecodeError:
-    """SET_ATTITUDE_TARGET -> (thrust [N], yaw rate [rad/s]) or a :class:`DecodeError`.
+    """SET_ATTITUDE_TARGET -> :class:`AttitudeSetpoint`, or a :class:`DecodeError` for a malformed one.
 
-    Accepted only with yaw rate and throttle in use, attitude ignored, roll/pitch rates ignored
-    (roll and pitch are the vehicle's own loop) and finite values with thrust in [0, 1].
+    Every field the mask puts in use must be finite: the quaternion (of norm 1 within
+    :data:`QUATERNION_NORM_TOLERANCE`) for an attitude setpoint, the yaw rate, the thrust (in
+    [0, 1]). Which masks are *flown* is the receiver's policy (:func:`setpoint_kind`).
     """
     err = _type_is(msg, "SET_ATTITUDE_TARGET")
     if err is not None:
@@ -411,31 +473,41 @@ def decode_set_attitude_target(
         mask = int(msg.type_mask)
         thrust = float(msg.thrust)
         yaw_rate = float(msg.body_yaw_rate)
+        q = tuple(float(v) for v in msg.q)
         time_boot_ms = int(msg.time_boot_ms)
         target = (int(msg.target_system), int(msg.target_component))
     except (AttributeError, TypeError, ValueError) as exc:
         return DecodeError(name, f"malformed fields: {exc}")
-    if mask & (IGNORE_BODY_YAW_RATE | IGNORE_THROTTLE | THRUST_BODY_SET):
-        return DecodeError(name, f"type_mask {mask} ignores yaw rate or throttle (need {SETPOINT_TYPE_MASK})")
-    if not mask & IGNORE_ATTITUDE:
-        return DecodeError(name, f"type_mask {mask}: attitude setpoints are not supported (need {SETPOINT_TYPE_MASK})")
-    if (mask & (IGNORE_BODY_ROLL_RATE | IGNORE_BODY_PITCH_RATE)) != (IGNORE_BODY_ROLL_RATE | IGNORE_BODY_PITCH_RATE):
-        return DecodeError(name, f"type_mask {mask}: roll/pitch rates are flown by the vehicle, set their ignore bits")
-    if not _finite(thrust, yaw_rate):
-        return DecodeError(name, f"non-finite setpoint (thrust={thrust}, body_yaw_rate={yaw_rate})")
-    if not 0.0 <= thrust <= 1.0:
-        return DecodeError(name, f"normalised thrust {thrust} outside [0, 1]")
+    euler = (0.0, 0.0, 0.0)
+    if setpoint_kind(mask) == "attitude":
+        if len(q) != 4 or not _finite(*q):
+            return DecodeError(name, f"non-finite attitude quaternion {q}")
+        norm = math.sqrt(sum(v * v for v in q))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            return DecodeError(name, f"attitude quaternion norm {norm:.4f} is not 1")
+        w, x, y, z = q
+        euler = euler_from_quaternion(x, y, z, w)
+    if not mask & IGNORE_BODY_YAW_RATE and not _finite(yaw_rate):
+        return DecodeError(name, f"non-finite body_yaw_rate {yaw_rate}")
+    if not mask & IGNORE_THROTTLE:
+        if not _finite(thrust):
+            return DecodeError(name, f"non-finite thrust {thrust}")
+        if not 0.0 <= thrust <= 1.0:
+            return DecodeError(name, f"normalised thrust {thrust} outside [0, 1]")
     src_system, src_component = _src(msg)
     return AttitudeSetpoint(
-        thrust_n=thrust * thrust_full_scale_n,
-        yaw_rate_radps=yaw_rate,
-        thrust_normalized=thrust,
+        thrust_n=thrust * thrust_full_scale_n if _finite(thrust) else 0.0,
+        yaw_rate_radps=yaw_rate if _finite(yaw_rate) else 0.0,
+        thrust_normalized=thrust if _finite(thrust) else 0.0,
         time_boot_ms=time_boot_ms,
         target_system=target[0],
         target_component=target[1],
         type_mask=mask,
         src_system=src_system,
         src_component=src_component,
+        roll_rad=euler[0],
+        pitch_rad=euler[1],
+        yaw_rad=euler[2],
     )
 
 
@@ -555,6 +627,19 @@ def decode_statustext(msg: MavMessage) -> StatusText | DecodeError:
         return DecodeError("STATUSTEXT", f"malformed fields: {exc}")
 
 
+def decode_collision(msg: MavMessage) -> Collision | DecodeError:
+    err = _type_is(msg, "COLLISION")
+    if err is not None:
+        return err
+    try:
+        return Collision(
+            int(msg.src), int(msg.id), int(msg.action), int(msg.threat_level), float(msg.time_to_minimum_delta),
+            float(msg.altitude_minimum_delta), float(msg.horizontal_minimum_delta), *_src(msg),
+        )
+    except (AttributeError, TypeError, ValueError) as exc:
+        return DecodeError("COLLISION", f"malformed fields: {exc}")
+
+
 def decode_param_request_list(msg: MavMessage) -> ParamRequestList | DecodeError:
     err = _type_is(msg, "PARAM_REQUEST_LIST")
     if err is not None:
@@ -628,6 +713,7 @@ _DECODERS: Final[dict[str, Any]] = {
     "SET_MODE": decode_set_mode,
     "COMMAND_ACK": decode_command_ack,
     "STATUSTEXT": decode_statustext,
+    "COLLISION": decode_collision,
     "PARAM_REQUEST_LIST": decode_param_request_list,
     "PARAM_REQUEST_READ": decode_param_request_read,
     "PARAM_SET": decode_param_set,
@@ -694,6 +780,36 @@ class MavlinkEncoder:
         self._mav.seq = (self._mav.seq + 1) % 256
         return buf
 
+    def forward(self, msg: MavMessage, src_system: int, src_component: int) -> bytes:
+        """``msg`` re-packed on this encoder's link with its original source ids (routing, as PX4's
+        ``MAV_x_FORWARD`` and mavlink-router do); signed with this link's key when it is signed."""
+        mav = self._mav
+        own = (mav.srcSystem, mav.srcComponent)
+        mav.srcSystem, mav.srcComponent = int(src_system), int(src_component)
+        try:
+            return self.pack(msg)
+        finally:
+            mav.srcSystem, mav.srcComponent = own
+
+    def collision(
+        self,
+        *,
+        threat_id: int,
+        action: int,
+        threat_level: int,
+        src: int = MAV_COLLISION_SRC_ADSB,
+        time_to_minimum_delta_s: float = math.nan,
+        altitude_minimum_delta_m: float = math.nan,
+        horizontal_minimum_delta_m: float = math.nan,
+    ) -> bytes:
+        """COLLISION (247); unknown times and distances go out as NaN."""
+        return self.pack(
+            mavlink2.MAVLink_collision_message(
+                int(src), int(threat_id) & _UINT32, int(action), int(threat_level), float(time_to_minimum_delta_s),
+                float(altitude_minimum_delta_m), float(horizontal_minimum_delta_m),
+            )
+        )
+
     def close(self) -> None:
         """Release the signing state (the last user writes the timestamp file). Idempotent."""
         state, self._signing = self._signing, None
@@ -716,17 +832,26 @@ class MavlinkEncoder:
         target_system: int = 1,
         target_component: int = 1,
         *,
+        roll_rad: float = 0.0,
+        pitch_rad: float = 0.0,
+        yaw_rad: float = 0.0,
         thrust_full_scale_n: float = DEFAULT_THRUST_FULL_SCALE_N,
+        type_mask: int = SETPOINT_TYPE_MASK,
     ) -> bytes:
-        """Yaw-rate + thrust setpoint (see the module docstring). Raises ValueError on non-finite input."""
-        if not _finite(thrust_n, yaw_rate_radps):
-            raise ValueError(f"non-finite setpoint: thrust_n={thrust_n}, yaw_rate_radps={yaw_rate_radps}")
+        """Attitude + yaw-rate + thrust setpoint (see the module docstring); angles rad (ZYX, FRD
+        w.r.t. NED). Raises ValueError on non-finite input."""
+        if not _finite(thrust_n, yaw_rate_radps, roll_rad, pitch_rad, yaw_rad):
+            raise ValueError(
+                f"non-finite setpoint: thrust_n={thrust_n}, yaw_rate_radps={yaw_rate_radps}, "
+                f"attitude={(roll_rad, pitch_rad, yaw_rad)}"
+            )
+        x, y, z, w = quaternion_from_euler(roll_rad, pitch_rad, yaw_rad)
         msg = mavlink2.MAVLink_set_attitude_target_message(
             int(time_boot_ms) & _UINT32,
             int(target_system),
             int(target_component),
-            SETPOINT_TYPE_MASK,
-            (1.0, 0.0, 0.0, 0.0),
+            int(type_mask) & 0xFF,
+            (w, x, y, z),
             0.0,
             0.0,
             float(yaw_rate_radps),

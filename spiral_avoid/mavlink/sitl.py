@@ -30,11 +30,25 @@ Who is listened to
       ones are dropped without an ACK (``foreign_sender``). Frames addressed to another
       ``target_system`` / ``target_component`` (0 = broadcast) are ignored (``not_for_us``).
     * Datagrams longer than :data:`MAX_DATAGRAM_BYTES` are dropped undecoded (``malformed``).
-    * **Setpoints are validated**: the type mask must be exactly
-      :data:`~spiral_avoid.mavlink.codec.SETPOINT_TYPE_MASK` (131, what the project's bridge sends:
-      yaw rate + thrust; stock PX4 would fly nothing with it, see :mod:`spiral_avoid.mavlink.codec`),
-      the values finite and the normalised thrust in [0, 1] (``bad_setpoint``); the autopilot limits
-      the yaw rate (:class:`~spiral_avoid.mavlink.autopilot.OffboardAutopilot`).
+    * **Setpoints are read as stock PX4 reads them** (``mavlink_receiver.cpp``,
+      ``handle_message_set_attitude_target``; :func:`~spiral_avoid.mavlink.codec.setpoint_kind`): an
+      attitude setpoint (attitude, yaw rate and thrust in use:
+      :data:`~spiral_avoid.mavlink.codec.SETPOINT_TYPE_MASK`, 3, what the bridge sends) flies the
+      quaternion's roll and pitch, the yaw rate and the thrust; a mask with the attitude and both
+      roll/pitch rates ignored (the old 131) flies nothing and refreshes no offboard stream, as on
+      PX4 (``setpoint_ignored``, logged, no STATUSTEXT since PX4 sends none). Stricter than PX4:
+      body-rate setpoints (not simulated), ignored throttle or yaw rate, ``thrust_body``, non-finite
+      values, a quaternion of norm not 1 and a normalised thrust outside [0, 1] are refused
+      (``bad_setpoint``); the autopilot limits the yaw rate
+      (:class:`~spiral_avoid.mavlink.autopilot.OffboardAutopilot`).
+
+Companion reports routed to the ground station
+    COLLISION (247) and STATUSTEXT from the offboard link's ``setpoint_senders`` (the companion:
+    the bridge reports an avoidance with them) are counted (:attr:`SitlStats.collision_reports`,
+    ``companion_texts``; the latest COLLISION in :attr:`SitlMavlinkServer.last_collision`) and sent
+    on to the GCS link with their own source ids, as PX4 routes with ``MAV_0_FORWARD`` enabled, at
+    most :data:`ROUTE_MAX_PER_S` per type and second (``route_flood``). Such reports from anyone else
+    are not routed (``not_routed``, logged only: answering a STATUSTEXT with one could ping-pong).
 
 MAVLink 2 signing (``offboard_signing`` / ``gcs_signing``)
     A link given a :class:`~spiral_avoid.mavlink.signing.SigningConfig` signs every frame it sends
@@ -46,10 +60,11 @@ MAVLink 2 signing (``offboard_signing`` / ``gcs_signing``)
     its link's id and timestamp, so every frame is encoded once per link. Like PX4 with
     ``MAV_SIGN_CFG`` = 2 (always; ``src/modules/mavlink/mavlink_sign_control.cpp``,
     ``MavlinkSignControl::accept_unsigned``), stricter in that PX4 still takes unsigned RADIO_STATUS,
-    ADSB_VEHICLE and COLLISION, which this server does not use.
+    ADSB_VEHICLE and COLLISION: here a signed link takes a COLLISION report only signed, like the rest.
 
 Every rejection is counted per reason in :attr:`SitlStats.rejected` (``foreign_peer_datagram``,
-``malformed``, ``foreign_sender``, ``bad_setpoint``, and the autopilot's ``disarm_refused``,
+``malformed``, ``foreign_sender``, ``bad_setpoint``, ``setpoint_ignored``, ``not_routed``,
+``route_flood``, and the autopilot's ``disarm_refused``,
 ``arm_refused``, ``mode_refused``, ``command_unsupported``, ``command_invalid``; the ground-station
 services' ``request_denied``, ``param_unknown``, ``param_read_only``, ``param_invalid``,
 ``param_type_mismatch``; ``yaw_rate_clamped`` is a limit, not a rejection).
@@ -130,6 +145,8 @@ from spiral_avoid.mavlink.autopilot import (
 )
 from spiral_avoid.mavlink.codec import (
     DEFAULT_THRUST_FULL_SCALE_N,
+    IGNORE_BODY_YAW_RATE,
+    IGNORE_THROTTLE,
     MAV_AUTOPILOT_PX4,
     MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
     MAV_CMD_REQUEST_MESSAGE,
@@ -149,7 +166,9 @@ from spiral_avoid.mavlink.codec import (
     MSG_ID_AUTOPILOT_VERSION,
     MSG_ID_HOME_POSITION,
     SETPOINT_TYPE_MASK,
+    THRUST_BODY_SET,
     AttitudeSetpoint,
+    Collision,
     CommandLong,
     DatagramDecoder,
     DecodeError,
@@ -184,6 +203,10 @@ _COMMAND_TYPES: Final[frozenset[str]] = frozenset(
     {"COMMAND_LONG", "SET_MODE", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"}
 )
 """Sent only by ``command_senders``: commands, mode changes and the parameter protocol."""
+_ROUTED_TYPES: Final[frozenset[str]] = frozenset({"COLLISION", "STATUSTEXT"})
+"""Reports of the companion (``setpoint_senders``, offboard link) routed to the ground station."""
+ROUTE_MAX_PER_S: Final[int] = 20
+"""Routed reports per message type and second at most; more are dropped (``route_flood``)."""
 STATUSTEXT_REASONS: Final[frozenset[str]] = frozenset({"foreign_sender", "bad_setpoint"})
 """Server-side rejections that also raise a (rate-limited) STATUSTEXT; the others are only logged."""
 MAX_DATAGRAM_BYTES: Final[int] = 1500
@@ -298,6 +321,19 @@ def sender_allowed(src: tuple[int, int], senders: Iterable[Sender]) -> bool:
     return any(src[0] == s and (c is None or src[1] == c) for s, c in senders)
 
 
+def _unflyable(kind: str, mask: int) -> str | None:
+    """Why this vehicle cannot fly a setpoint PX4 would take (None: it can)."""
+    if kind == "body_rate":
+        return f"body-rate setpoints are not simulated (send the attitude: type_mask {SETPOINT_TYPE_MASK})"
+    if mask & IGNORE_THROTTLE:
+        return "throttle ignored: PX4 would fly zero thrust"
+    if mask & THRUST_BODY_SET:
+        return "thrust_body is not in this MAVLink dialect: send the collective thrust"
+    if mask & IGNORE_BODY_YAW_RATE:
+        return "yaw rate ignored: the simulated vehicle yaws by rate only"
+    return None
+
+
 class VehicleLike(Protocol):
     """What the server needs of the simulated vehicle.
 
@@ -312,8 +348,11 @@ class VehicleLike(Protocol):
         """
         ...
 
-    def apply_setpoint(self, thrust_n: float | None, yaw_rate: float | None) -> None:
-        """Fly ``(thrust [N], yaw rate [rad/s])``; ``None`` = the vehicle's own hover/hold controller."""
+    def apply_setpoint(
+        self, thrust_n: float | None, yaw_rate: float | None, attitude: tuple[float, float] | None = None
+    ) -> None:
+        """Fly ``(thrust [N], yaw rate [rad/s])`` at ``attitude`` = ``(roll, pitch)`` rad (FRD w.r.t.
+        NED; None: the vehicle's own velocity hold); thrust ``None`` = its own hover/hold controller."""
         ...
 
 
@@ -350,6 +389,8 @@ class SitlStats:
     """Setpoints accepted (all from allowed senders)."""
     setpoints_rejected: int = 0
     """Setpoints of allowed senders that were not valid (also in ``rejected['bad_setpoint']``)."""
+    setpoints_ignored: int = 0
+    """Setpoints whose mask PX4 flies nothing with (also in ``rejected['setpoint_ignored']``)."""
     commands: int = 0
     """Commands of allowed senders, addressed to this autopilot, handled (answered with an ACK)."""
     commands_accepted: int = 0
@@ -366,6 +407,12 @@ class SitlStats:
     accepted_commands: dict[str, int] = field(default_factory=dict)
     """The commands among ``accepted``, by link name."""
     statustext_suppressed: int = 0
+    collision_reports: int = 0
+    """COLLISION reports of the companion received (and routed to the ground station)."""
+    companion_texts: int = 0
+    """STATUSTEXT frames of the companion received (and routed to the ground station)."""
+    routed: int = 0
+    """Companion reports sent on to the ground-station link."""
     log_suppressed: int = 0
     params_sent: int = 0
     """PARAM_VALUEs sent (list, reads, echoes), over all links."""
@@ -496,6 +543,9 @@ class SitlMavlinkServer:
         self.last_error: BaseException | None = None
         self._links: list[_Link] = []
         self._gcs: _Link | None = None
+        self.last_collision: Collision | None = None
+        """The companion's latest COLLISION report."""
+        self._route_window: dict[str, tuple[int, int]] = {}
         try:
             ids, decode_stats = (self.system_id, self.component_id), self.stats.decode
             self._offboard = _Link("offboard", (bind_host, int(offboard_local_port)), offboard_remote,
@@ -656,6 +706,9 @@ class SitlMavlinkServer:
             msg_type = str(msg.get_type())
         except AttributeError:
             return
+        if msg_type in _ROUTED_TYPES:
+            self._route(msg, msg_type, link, now)
+            return
         is_setpoint = msg_type in _SETPOINT_TYPES
         if not is_setpoint and msg_type not in _COMMAND_TYPES:
             return  # HEARTBEATs and anything else from the clients need no answer and change nothing
@@ -813,14 +866,61 @@ class SitlMavlinkServer:
             if encode is not None:
                 self._send_on(gcs, encode)
 
+    def _route(self, msg: MavMessage, msg_type: str, link: _Link, now: float) -> None:
+        """A companion's COLLISION or STATUSTEXT: kept, counted and routed to the ground station with
+        its own source ids, as PX4 forwards with ``MAV_0_FORWARD`` (``mavlink_main.cpp``,
+        ``Mavlink::forward_message``), at most :data:`ROUTE_MAX_PER_S` per type and second. Only from
+        the offboard link's ``setpoint_senders``: anyone else's reports are dropped."""
+        src = _source(msg)
+        if link is not self._offboard or not sender_allowed(src, self.setpoint_senders):
+            self._reject("not_routed", f"{msg_type} from {src[0]}/{src[1]} on the {link.name} link not routed", now)
+            return
+        decoded = decode_message(msg)
+        if isinstance(decoded, DecodeError):
+            self._reject("malformed", f"{decoded.msg_type}: {decoded.reason}", now)
+            return
+        if isinstance(decoded, Collision):
+            self.stats.collision_reports += 1
+            self.last_collision = decoded
+        else:
+            self.stats.companion_texts += 1
+        second = math.floor(now)
+        window, n = self._route_window.get(msg_type, (second, 0))
+        n = n + 1 if window == second else 1
+        self._route_window[msg_type] = (second, n)
+        if n > ROUTE_MAX_PER_S:
+            self._reject("route_flood", f"{msg_type} from {src[0]}/{src[1]}: over {ROUTE_MAX_PER_S}/s, not routed", now)
+            return
+        if self._gcs is not None:
+            self._send_on(self._gcs, lambda enc: enc.forward(msg, *src))
+            self.stats.routed += 1
+
     def _on_setpoint(self, sp: AttitudeSetpoint, link: _Link, now: float) -> None:
-        if sp.type_mask != SETPOINT_TYPE_MASK:
-            self._bad_setpoint(f"type_mask {sp.type_mask} (accepted: {SETPOINT_TYPE_MASK}, yaw rate + thrust)", now)
+        """Fly what stock PX4 flies (:func:`~spiral_avoid.mavlink.codec.setpoint_kind`), refuse the rest.
+
+        As ``mavlink_receiver.cpp``: a mask with the attitude and both roll/pitch rates ignored
+        (e.g. :data:`~spiral_avoid.mavlink.codec.LEGACY_TYPE_MASK`) publishes nothing, not even
+        offboard proof of life, and PX4 says nothing on the link: counted (``setpoint_ignored``) and
+        logged here, no STATUSTEXT. Setpoints PX4 would fly but this vehicle cannot are refused with
+        a reason (``bad_setpoint``, STATUSTEXT): body rates (not simulated), throttle ignored (PX4
+        would fly zero thrust), ``thrust_body`` (not in this dialect), yaw rate ignored (the
+        simulated yaw is flown by rate, eq. 23; PX4 would hold the quaternion's yaw).
+        """
+        kind, mask = sp.kind, sp.type_mask
+        if kind == "none":
+            self.stats.setpoints_ignored += 1
+            self._reject(
+                "setpoint_ignored",
+                f"SET_ATTITUDE_TARGET type_mask {mask}: attitude and body rates ignored, PX4 flies nothing "
+                f"(send the attitude: type_mask {SETPOINT_TYPE_MASK})",
+                now,
+            )
             return
-        if not (math.isfinite(sp.thrust_normalized) and 0.0 <= sp.thrust_normalized <= 1.0):
-            self._bad_setpoint(f"normalised thrust {sp.thrust_normalized} outside [0, 1]", now)
+        refusal = _unflyable(kind, mask)
+        if refusal is not None:
+            self._bad_setpoint(f"type_mask {mask}: {refusal}", now)
             return
-        if self.autopilot.on_setpoint(now, sp.thrust_n, sp.yaw_rate_radps):
+        if self.autopilot.on_setpoint(now, sp.thrust_n, sp.yaw_rate_radps, attitude=(sp.roll_rad, sp.pitch_rad)):
             self.stats.setpoints += 1
             self.stats.accepted[link.name] += 1
         else:
@@ -859,7 +959,7 @@ class SitlMavlinkServer:
         if setpoint is None:
             self.vehicle.apply_setpoint(None, None)
         else:
-            self.vehicle.apply_setpoint(setpoint[0], setpoint[1])
+            self.vehicle.apply_setpoint(setpoint[0], setpoint[1], self.autopilot.last_attitude)
 
     def _send_ack(self, ack: AckFields) -> None:
         """COMMAND_ACK to every client, addressed to the one that asked."""

@@ -40,6 +40,8 @@ class StubVehicle:
         self.landed = False
         """The server's land detector input: hovering, so a disarm needs the force magic number."""
         self.last: tuple[float | None, float | None] = (None, None)
+        self.last_attitude: tuple[float, float] | None = None
+        """``(roll, pitch)`` rad of the last setpoint applied (None: the vehicle's own velocity hold)."""
         self.applied = 0
         self.flown = 0
         """How many times an offboard (non-None) setpoint was applied."""
@@ -52,9 +54,12 @@ class StubVehicle:
         values = (0.01, -0.02, yaw, 0.001, -0.002, self.yaw_rate, 1.0, 2.0, self.z, 0.1, 0.0, 0.0)
         return values if self.valid else (math.nan,) * 12
 
-    def apply_setpoint(self, thrust_n: float | None, yaw_rate: float | None) -> None:
+    def apply_setpoint(
+        self, thrust_n: float | None, yaw_rate: float | None, attitude: tuple[float, float] | None = None
+    ) -> None:
         with self._lock:
             self.last = (thrust_n, yaw_rate)
+            self.last_attitude = attitude
             self.applied += 1
             if thrust_n is not None and yaw_rate is not None:
                 self.flown += 1

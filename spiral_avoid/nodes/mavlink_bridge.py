@@ -8,8 +8,17 @@ SITL graph. A receive thread blocks on the socket and turns each datagram into R
 once; the control-rate timer (``control_period_s`` on the node clock) supervises the link and the
 offboard handshake.
 
-Setpoints out (``/setpoint/active`` -> ``SET_ATTITUDE_TARGET``, type mask 131: body yaw rate +
-normalised thrust ``F / thrust_full_scale_n``)
+Setpoints out (``/setpoint/active`` -> ``SET_ATTITUDE_TARGET``, type mask 3: attitude + body yaw
+rate + normalised thrust ``F / thrust_full_scale_n``, what stock PX4 offboard and ArduPilot GUIDED fly,
+see :mod:`spiral_avoid.mavlink.codec`)
+    Roll and pitch are the velocity-holding loop's (:class:`~spiral_avoid.core.velocity_hold.VelocityHold`,
+    the plant's law and gains ``velocity_kp_per_s``, ``velocity_ki_per_s2``, ``max_tilt_rad``), run
+    here on the autopilot's LOCAL_POSITION_NED velocity and ATTITUDE yaw at every send, restarted
+    bumplessly from the flown attitude while the autopilot is not in OFFBOARD; the quaternion's yaw
+    is the current yaw advanced by one control period at the commanded rate (PX4 tracks ``q_d`` with
+    ``body_yaw_rate`` as feed-forward). Without telemetry younger than ``telemetry_max_age_s`` (on
+    the node clock and on the monotonic clock both: a sim clock run faster than real time, or frozen,
+    does not age it) no setpoint is sent (``dropped_no_telemetry``).
     Each ``/setpoint/active`` (``sensor_msgs/JointState`` [thrust N, yaw_rate rad/s]) is sent the
     moment it arrives, unless its stamp is more than ``max_command_age_s`` (default 3 control
     periods) older than the node clock, or that much in the future: such a command is dropped and
@@ -18,6 +27,14 @@ normalised thrust ``F / thrust_full_scale_n``)
     it is still younger than ``max_command_age_s`` (it fills one lost message, it cannot keep a
     dead controller alive). When the supervisor stops, the stream stops and the autopilot's
     COM_OF_LOSS_T failsafe takes over.
+
+Avoidance reports (``/supervisor/mode`` and ``/avoidance/decision`` in, behind input gates)
+    While the supervisor avoids, a COLLISION (247) goes to the autopilot at once and every second,
+    and a STATUSTEXT names the decision ("Avoiding: above/convergent | danger/convergent"); at the end one
+    COLLISION with threat NONE and "Traffic avoided, regular flight"
+    (:class:`~spiral_avoid.mavlink.avoidance_report.AvoidanceReporter`). The autopilot routes them
+    to the ground station (PX4 with ``MAV_0_FORWARD``; the simulator does). Counters
+    ``collision_reports``, ``status_reports``.
 
 Own stream before the first setpoint
     PX4 only accepts OFFBOARD after a setpoint stream has run > 2 Hz for 1 s, and the supervisor
@@ -86,12 +103,12 @@ MAVLink 2 signing (``signing_key_file``: 32 raw bytes or 64 hex digits; "" = uns
     node before it binds its port (one line, exit status 2).
 
 Telemetry in (stamps = ``time_boot_ms``, which the SITL sim sets to sim time)
-    ATTITUDE -> ``/vehicle/attitude`` (``sensor_msgs/Imu``, frame ``base_link``): ``orientation`` =
+    ATTITUDE -> ``/vehicle/attitude`` (``sensor_msgs/Imu``, frame ``base_link_frd``): ``orientation`` =
     body FRD w.r.t. NED from ZYX roll/pitch/yaw, ``angular_velocity`` = body rates (rad/s),
     ``linear_acceleration_covariance[0] = -1`` (no acceleration data). LOCAL_POSITION_NED ->
-    ``/vehicle/velocity`` (``geometry_msgs/TwistStamped``, frame ``ned``: ``linear`` = NED velocity
+    ``/vehicle/velocity`` (``geometry_msgs/TwistStamped``, frame ``odom_ned``: ``linear`` = NED velocity
     m/s, ``angular`` = latest body rates) and ``/vehicle/pose`` (``geometry_msgs/PoseStamped``,
-    frame ``ned``: position m, orientation from the latest ATTITUDE).
+    frame ``odom_ned``: position m, orientation from the latest ATTITUDE).
 
 ``/diagnostics``: link state (WAITING / CONNECTED / LOST), seconds since the last heartbeat, mode,
 armed, handshake state, authority (STARTING / OFFBOARD / FAILSAFE / PILOT) and why it yielded,
@@ -109,12 +126,15 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
+from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.clock import Clock
 from rclpy.clock_type import ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import String
 
+from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
 from spiral_avoid.core.local_params import (
     LOCAL_SCHEMA,
@@ -125,6 +145,8 @@ from spiral_avoid.core.local_params import (
 )
 from spiral_avoid.core.params import COMMON, load_params
 from spiral_avoid.core.supervisor import RegularController, SupervisorConfig
+from spiral_avoid.core.velocity_hold import VELOCITY_HOLD_KEYS, VelocityHold, VelocityHoldConfig
+from spiral_avoid.mavlink.avoidance_report import AvoidanceReporter, CollisionReport
 from spiral_avoid.mavlink.client import (
     ClientUpdate,
     HandshakeState,
@@ -220,6 +242,8 @@ def bridge_param_defaults() -> dict[str, Any]:
         "arm": True,
         "reengage_offboard": True,
         "handshake_retry_s": 2.0,
+        **{key: p["quadrotor_sim"][key] for key in VELOCITY_HOLD_KEYS},
+        "telemetry_max_age_s": 0.5,
         "signing_key_file": "",
         "signing_link_id": SIGNING_LINK_IDS[NODE_NAME],
         "signing_timestamp_file": "",
@@ -266,6 +290,13 @@ class MavlinkBridgeNode(Node):
         self.stall_s = max(self.max_age_s, GAP_FILL_PERIODS * self.period_s)
         """A gap in our own setpoint stream longer than this (node or monotonic clock) is a stall."""
         self.regular = RegularController(declare_regular_control(self, p))
+        self.velocity_hold = VelocityHold(VelocityHoldConfig.from_params(p))
+        """Roll and pitch of every setpoint: the vehicle's velocity loop, flown here (stock autopilots
+        take an attitude setpoint; see :mod:`spiral_avoid.core.velocity_hold`)."""
+        self.telemetry_max_age_s = float(p["telemetry_max_age_s"])
+        self.last_attitude_t = self.last_attitude_mono = -math.inf
+        self.last_position_t = self.last_position_mono = -math.inf
+        self.last_hold_t = -math.inf
         self._lock = threading.RLock()
         self.signing = bridge_signing(p)
         try:
@@ -325,6 +356,13 @@ class MavlinkBridgeNode(Node):
         self.setpoint_sub = gated_subscription(
             self, self.health, GatedCallbackGroup(), "setpoint", topics.SETPOINT, JointState, self.on_setpoint
         )
+        self.reporter = AvoidanceReporter()
+        """COLLISION and STATUSTEXT reports of the avoidance (routed by the autopilot to the ground station)."""
+        report_group = GatedCallbackGroup()
+        self.decision_sub = gated_subscription(
+            self, self.health, report_group, "decision", topics.DECISION, DiagnosticStatus, self.on_decision
+        )
+        self.mode_sub = gated_subscription(self, self.health, report_group, "mode", topics.MODE, String, self.on_mode)
         self.timer = self.create_timer(self.period_s, self.on_tick)
         self.loop_timing = self.health.time_loop(self.period_s)
         """Jitter of SET_ATTITUDE_TARGET as sent (the setpoint's instant, wall time of the send)."""
@@ -410,9 +448,10 @@ class MavlinkBridgeNode(Node):
 
     def _publish_attitude(self, att: Attitude) -> None:
         self.last_attitude = att
+        self.last_attitude_t, self.last_attitude_mono = now_s(self), time.monotonic()
         msg = Imu()
         msg.header.stamp = time_msg(att.time_boot_ms * 1e-3)
-        msg.header.frame_id = "base_link"
+        msg.header.frame_id = topics.BODY_FRAME
         o = msg.orientation
         o.x, o.y, o.z, o.w = quaternion_from_euler(att.roll, att.pitch, att.yaw)
         w = msg.angular_velocity
@@ -424,10 +463,11 @@ class MavlinkBridgeNode(Node):
 
     def _publish_position(self, pos: LocalPosition) -> None:
         self.last_position = pos
+        self.last_position_t, self.last_position_mono = now_s(self), time.monotonic()
         stamp = time_msg(pos.time_boot_ms * 1e-3)
         tw = TwistStamped()
         tw.header.stamp = stamp
-        tw.header.frame_id = "ned"
+        tw.header.frame_id = topics.WORLD_FRAME
         tw.twist.linear.x, tw.twist.linear.y, tw.twist.linear.z = float(pos.vx), float(pos.vy), float(pos.vz)
         att = self.last_attitude
         if att is not None:
@@ -439,7 +479,7 @@ class MavlinkBridgeNode(Node):
         self.velocity_pub.publish(tw)
         pose = PoseStamped()
         pose.header.stamp = stamp
-        pose.header.frame_id = "ned"
+        pose.header.frame_id = topics.WORLD_FRAME
         pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = float(pos.x), float(pos.y), float(pos.z)
         o = pose.pose.orientation
         if att is not None:
@@ -493,17 +533,49 @@ class MavlinkBridgeNode(Node):
             return False
         return True
 
+    def _attitude_setpoint(self, now: float, yaw_rate: float) -> tuple[float, float, float] | None:
+        """``(roll, pitch, yaw)`` rad for a setpoint sent now: the velocity hold on the latest
+        LOCAL_POSITION_NED velocity and ATTITUDE yaw, and the yaw the heading reaches by the next
+        setpoint at ``yaw_rate``. None when that telemetry is missing or older than
+        ``telemetry_max_age_s``: an attitude setpoint would then be a guess, so none is sent and the
+        autopilot's offboard-loss failsafe takes over if it lasts.
+
+        Outside OFFBOARD the hold restarts from the attitude flown (bumpless): it takes over from the
+        autopilot's own velocity loop without a jump when OFFBOARD engages."""
+        att, pos = self.last_attitude, self.last_position
+        age = now - min(self.last_attitude_t, self.last_position_t)
+        wall_age = time.monotonic() - min(self.last_attitude_mono, self.last_position_mono)
+        if att is None or pos is None or min(age, wall_age) > self.telemetry_max_age_s:
+            return None  # old on the node clock and on the wall clock alike (a sim run fast or frozen is not)
+        hold = self.velocity_hold
+        vn, ve, yaw = float(pos.vx), float(pos.vy), float(att.yaw)
+        if self.client.mode != "OFFBOARD" or not hold.engaged:
+            hold.engage(vn, ve, yaw, float(att.roll), float(att.pitch))
+            self.last_hold_t = now - self.period_s
+        dt = min(max(now - self.last_hold_t, 0.0), 3.0 * self.period_s)
+        self.last_hold_t = now
+        roll, pitch = hold.command(vn, ve, yaw, dt)
+        return roll, pitch, wrap(yaw + yaw_rate * self.period_s)
+
     def _send(self, now: float, stamp: float, thrust: float, yaw_rate: float) -> None:
         """Send one setpoint (stepping the handshake when it runs); ``stamp`` is already checked fresh."""
         if self.client.autopilot_address is None:
             self.health.count("dropped_no_link")
             return
+        attitude = self._attitude_setpoint(now, yaw_rate)
+        if attitude is None:
+            self.health.drop(
+                "no_telemetry",
+                f"no ATTITUDE/LOCAL_POSITION_NED younger than {self.telemetry_max_age_s:g} s: setpoint not sent "
+                "(its roll and pitch would be a guess)",
+            )
+            return
         if self.handshake is not None:
-            status = self.handshake.step(now, thrust, yaw_rate)  # sends the setpoint too
+            status = self.handshake.step(now, thrust, yaw_rate, attitude)  # sends the setpoint too
             result = SendResult.SENT
             self._on_handshake(now, status.state, status.result, status.reason, status.attempts)
         else:
-            result = self.client.send_setpoint(thrust, yaw_rate, stamp, now)
+            result = self.client.send_setpoint(thrust, yaw_rate, stamp, now, attitude=attitude)
         if result is SendResult.SENT:
             mono = time.monotonic()
             if math.isfinite(self.last_sent_mono) and self._send_gap(now, mono) > self.stall_s:
@@ -514,6 +586,29 @@ class MavlinkBridgeNode(Node):
         else:
             self.health.count(f"send_{result.value.lower()}")
 
+    # --- avoidance reports -----------------------------------------------------------------------------
+
+    def on_decision(self, msg: DiagnosticStatus) -> None:
+        values = {kv.key: kv.value for kv in msg.values}
+        with self._lock:
+            self.reporter.on_decision(values.get("colatitude_branch", "?")[:32], values.get("azimuth_branch", "?")[:32])
+
+    def on_mode(self, msg: String) -> None:
+        with self._lock:
+            self.reporter.on_mode(str(msg.data), now_s(self))
+
+    def _send_reports(self, now: float) -> None:
+        for report in self.reporter.due(now):
+            if isinstance(report, CollisionReport):
+                result = self.client.send_collision(
+                    threat_id=report.threat_id, action=report.action, threat_level=report.threat_level
+                )
+                self.health.count("collision_reports" if result is SendResult.SENT else "collision_reports_unsent")
+            else:
+                result = self.client.send_statustext(report.severity, report.text)
+                self.health.count("status_reports" if result is SendResult.SENT else "status_reports_unsent")
+                logger(self).info(f"reported to the autopilot: {report.text}")
+
     # --- the control-rate tick -----------------------------------------------------------------------
 
     def on_tick(self) -> None:
@@ -522,6 +617,7 @@ class MavlinkBridgeNode(Node):
             with self._lock:
                 now = now_s(self)
                 self._handle_update(self.client.poll(now, max_datagrams=RX_BATCH))
+                self._send_reports(now)
                 self._maybe_start_handshake(now)
                 if not self.forwarding:
                     pos, att = self.last_position, self.last_attitude

@@ -45,6 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
+from spiral_avoid.core.velocity_hold import bumpless_integrators
 
 Vec3 = NDArray[np.float64]
 
@@ -222,11 +223,21 @@ class QuadrotorPlant:
         """Level hover thrust ``m g``, N (``z_ddot = 0`` with no tilt and no vertical drag)."""
         return self.cfg.mass_kg * self.cfg.gravity_mps2
 
-    def step(self, thrust_n: float, yaw_rate_cmd_radps: float, dt: float) -> None:
+    def step(
+        self,
+        thrust_n: float,
+        yaw_rate_cmd_radps: float,
+        dt: float,
+        attitude_cmd: tuple[float, float] | None = None,
+    ) -> None:
         """Advance ``dt`` (one control period, a whole number of substeps) holding the commands.
 
         ``thrust_n`` (N) and ``yaw_rate_cmd_radps`` (rad/s) are the VPC's ``[F, Omega]``; actuation
         noise is added, the sum is delayed, the thrust is clamped to ``[0, max_thrust_n]``.
+        ``attitude_cmd`` = ``(roll, pitch)`` rad replaces the plant's own velocity loop for this
+        step (an autopilot flying an external attitude setpoint: the loop then runs where the
+        setpoint is made, :class:`~spiral_avoid.core.velocity_hold.VelocityHold`); each is clamped
+        to ``max_tilt_rad`` and the integrators hold. ``None`` (the default): the plant's loop.
         """
         h = self._h
         n = round(dt / h)
@@ -234,6 +245,13 @@ class QuadrotorPlant:
             raise InvalidInputError(f"dt={dt!r} s is not a positive multiple of the substep {h:g} s")
         if not (math.isfinite(thrust_n) and math.isfinite(yaw_rate_cmd_radps)):
             raise InvalidInputError(f"non-finite command F={thrust_n!r}, Omega={yaw_rate_cmd_radps!r}")
+        external = attitude_cmd is not None
+        ph_x = th_x = 0.0
+        if attitude_cmd is not None:
+            ph_x, th_x = (float(a) for a in attitude_cmd)
+            if not (math.isfinite(ph_x) and math.isfinite(th_x)):
+                raise InvalidInputError(f"non-finite attitude command {attitude_cmd!r}")
+            ph_x, th_x = _clamp(ph_x, self.cfg.max_tilt_rad), _clamp(th_x, self.cfg.max_tilt_rad)
         cfg = self.cfg
         turb = self._turb
         qf, qw = self._q_f, self._q_w
@@ -281,18 +299,21 @@ class QuadrotorPlant:
             omega += a_yaw * (w_in + tz - omega)
             psi += h * omega
             c, s = cos(psi), sin(psi)
-            # Velocity loop (PI) in the heading frame -> pitch/roll commands.
-            eu = v_ref - (c * vn + s * ve)
-            ew = s * vn - c * ve
-            # clamps as comparisons: the same values as min(max(x, -l), l), at a third of the cost
-            iu += h * eu
-            iu = ilim if iu > ilim else (-ilim if iu < -ilim else iu)
-            iw += h * ew
-            iw = ilim if iw > ilim else (-ilim if iw < -ilim else iw)
-            th_c = -atan((kp * eu + ki * iu) / g)
-            th_c = tilt if th_c > tilt else (-tilt if th_c < -tilt else th_c)
-            ph_c = atan((kp * ew + ki * iw) * cos(th_c) / g)
-            ph_c = tilt if ph_c > tilt else (-tilt if ph_c < -tilt else ph_c)
+            if external:
+                th_c, ph_c = th_x, ph_x
+            else:
+                # Velocity loop (PI) in the heading frame -> pitch/roll commands.
+                eu = v_ref - (c * vn + s * ve)
+                ew = s * vn - c * ve
+                # clamps as comparisons: the same values as min(max(x, -l), l), at a third of the cost
+                iu += h * eu
+                iu = ilim if iu > ilim else (-ilim if iu < -ilim else iu)
+                iw += h * ew
+                iw = ilim if iw > ilim else (-ilim if iw < -ilim else iw)
+                th_c = -atan((kp * eu + ki * iu) / g)
+                th_c = tilt if th_c > tilt else (-tilt if th_c < -tilt else th_c)
+                ph_c = atan((kp * ew + ki * iw) * cos(th_c) / g)
+                ph_c = tilt if ph_c > tilt else (-tilt if ph_c < -tilt else ph_c)
             theta += a_att * (th_c - theta) + rate_y
             phi += a_att * (ph_c - phi) + rate_x
             cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)
@@ -313,6 +334,17 @@ class QuadrotorPlant:
         self._phi, self._theta, self._psi, self._omega = phi, theta, psi, omega
         self._thrust, self._iu, self._iw = thrust, iu, iw
         self.time_s += n * h
+
+    def resume_velocity_loop(self) -> None:
+        """Hand the attitude back to the plant's own velocity loop without a bump: its integrators
+        are set so that its next command is the attitude flown now (after external attitude steps)."""
+        cfg = self.cfg
+        c, s = math.cos(self._psi), math.sin(self._psi)
+        errors = (cfg.forward_speed_mps - (c * self._vn + s * self._ve), s * self._vn - c * self._ve)
+        self._iu, self._iw = bumpless_integrators(
+            errors, (self._phi, self._theta), g=cfg.gravity_mps2, kp=cfg.velocity_kp_per_s,
+            ki=cfg.velocity_ki_per_s2, limit=self._int_limit,
+        )
 
     # Cheap scalar accessors for a 40 Hz loop (``state`` builds arrays).
     @property
