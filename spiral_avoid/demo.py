@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from spiral_avoid.campaign.plots import COLLISION_RADIUS_M, plot_flight
+from spiral_avoid.campaign.plots import plot_flight
+from spiral_avoid.core.outcome import is_collision
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.pipeline import AvoidancePipeline
 from spiral_avoid.core.vpc_model import VPCConfig
@@ -57,7 +58,7 @@ def summary(log: FlightLog) -> dict[str, object]:
     d = log.decision
     return {
         "min_range_m": round(log.min_range_m, 4),
-        "collision": log.min_range_m < COLLISION_RADIUS_M,
+        "collision": is_collision(log.min_range_m),
         "k_d_s": log.k_d_s,
         "k_s_s": log.k_s_s,
         "decision": d.as_dict() if d is not None else None,

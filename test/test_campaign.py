@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 
 from spiral_avoid.campaign.cli import main as campaign_main
-from spiral_avoid.campaign.encounter_run import EncounterResult, EncounterRunner, classify
+from spiral_avoid.campaign.encounter_run import EncounterResult, EncounterRunner
 from spiral_avoid.campaign.engines import jobs_for, run_local, run_ray
 from spiral_avoid.campaign.stats import risk_ratio, wilson
+from spiral_avoid.core.outcome import classify, is_collision
 from spiral_avoid.core.params import load_params
 from spiral_avoid.sim.encounters import Encounter, generate_campaign
 
@@ -47,10 +48,12 @@ def strip_wall(r: EncounterResult) -> EncounterResult:
 
 
 def test_classification() -> None:
-    assert classify(0.1, 100) == "collision"
-    assert classify(math.nan, None) == "collision"
-    assert classify(0.3, 100) == "successful"
-    assert classify(0.3, None) == "unsuccessful"
+    assert classify(0.1, True) == "collision"
+    assert classify(math.nan, False) == "collision"
+    assert classify(0.3, True) == "successful"
+    assert classify(0.3, False) == "unsuccessful"
+    assert classify(0.25, False) == "unsuccessful"  # at the radius: not inside it
+    assert classify(None, True) == "successful" and not is_collision(None)  # no range known
 
 
 def test_fixed_encounter_is_bit_for_bit_reproducible(runner: EncounterRunner) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
-from node_harness import Harness, counter, sim_time_overrides, stamp_s, start_and_interrupt
+from node_harness import Harness, counter, node_status, sim_time_overrides, stamp_s, start_and_interrupt, status_value
 from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
 
@@ -206,7 +206,7 @@ def size_msg(t: float, theta: float) -> JointState:
     """CAMERA_ANGULAR_SIZE as quadrotor_sim publishes it (built by hand, so NaN can be sent)."""
     msg = JointState()
     msg.header.stamp = time_msg(t)
-    msg.header.frame_id = "camera"
+    msg.header.frame_id = topics.CAMERA_FRAME
     msg.name = [topics.SIZE_NAME]
     msg.position = [theta]
     return msg
@@ -282,3 +282,36 @@ def test_a_camera_without_sizes_keeps_the_two_entry_features(rig: Rig) -> None:
     from spiral_avoid.nodes.conversions import parse_features_size
 
     assert parse_features_size(feats[-1]) is None
+
+
+def test_a_bearing_waits_for_its_own_instants_attitude(rig: Rig) -> None:
+    """The attitude of a frame's instant may arrive after the frame (it comes through the bridge): the
+    frame waits for it and is de-rotated with it, not with the older sample already there."""
+    h, node, feats, diags = rig
+    sigma0, gamma0 = 1.1, -0.4
+    h.set_time(30.0, wait_for=[node])
+    h.publish_attitude(29.975, 0.3, -0.2, 0.5)  # the previous instant: a very different attitude
+    assert h.spin_until(lambda: node.attitudes.latest is not None)
+    roll, pitch, yaw = 0.05, 0.1, 0.5
+    h.publish_bearing(30.0, camera_bearing(sigma0, gamma0, roll, pitch, yaw))
+    h.spin_for(0.01)
+    assert not feats  # waiting: not de-rotated with the 29.975 s attitude
+    h.publish_attitude(30.0, roll, pitch, yaw)
+    assert h.spin_until(lambda: len(feats) == 1)
+    assert feats[0].position[0] == pytest.approx(sigma0, abs=1e-6)
+    assert feats[0].position[1] == pytest.approx(gamma0, abs=1e-6)
+    # Its attitude never comes: after attitude_wait_s the frame goes with the nearest sample, counted.
+    h.set_time(30.1, wait_for=[node])
+    h.publish_bearing(30.1, camera_bearing(sigma0, gamma0, roll, pitch, yaw))
+    assert h.spin_until(lambda: len(feats) == 2, 2.0)
+    assert feats[1].position[0] == pytest.approx(sigma0, abs=1e-6)  # same attitude as at 30.0 s: exact
+    assert h.spin_until(lambda: counter(diags, NAME, "bearings_attitude_late") == 1, 2.0)
+
+
+def test_inputs_ready_says_when_every_required_input_has_arrived(rig: Rig) -> None:
+    """What the simulator's pre-roll waits for before it starts the encounter."""
+    h, node, _, diags = rig
+    assert h.spin_until(lambda: status_value(node_status(diags, NAME), "inputs_ready") == "false", 2.0)
+    h.set_time(1.0, wait_for=[node])
+    h.publish_attitude(1.0)  # the attitude is required; the bearing is not (it comes with the encounter)
+    assert h.spin_until(lambda: status_value(node_status(diags, NAME), "inputs_ready") == "true", 2.0)

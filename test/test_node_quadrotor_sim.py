@@ -35,11 +35,12 @@ from spiral_avoid.mavlink.codec import (
 )
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError
-from spiral_avoid.nodes.quadrotor_sim import QuadrotorSimNode, clock_due_after_data
+from spiral_avoid.nodes.quadrotor_sim import QuadrotorSimNode
 from spiral_avoid.sim.camera import CameraConfig, SphericalCamera
 from spiral_avoid.sim.closed_loop import fly
 from spiral_avoid.sim.encounters import EncounterConfig, camera_rng, generate_encounter, plant_rng, size_rng
 from spiral_avoid.sim.plant import PlantConfig, QuadrotorPlant
+from spiral_avoid.sim.vehicle import clock_due_after_data
 
 T_S = 0.025
 T_I = 0.1
@@ -120,7 +121,7 @@ def test_camera_bearings_at_10_hz_of_sim_time_and_the_encounter_is_latched(harne
     assert stamps[0] == pytest.approx(sim.encounter_start_s or 0.0, abs=1e-9)
     assert np.allclose(np.diff(stamps), T_I, atol=1e-9), np.diff(stamps)
     for b in bearings:
-        assert b.header.frame_id == "camera"
+        assert b.header.frame_id == "camera_frd"
         assert math.isclose(math.hypot(b.vector.x, b.vector.y, b.vector.z), 1.0, rel_tol=1e-9)
     assert len(ranges) >= 4 * len(bearings) - 4  # ground truth at the control rate
     # A late joiner still gets the exact encounter record (transient local).
@@ -392,7 +393,7 @@ def test_own_controller_flight_and_camera_match_the_in_process_loop_exactly(harn
     assert np.max(np.abs(b - np.asarray(shots))) < 1e-12
     # the apparent sizes too (same camera model and size_rng stream), one per frame with the frame's stamp
     assert h.spin_until(lambda: len(sizes) == 20, 5.0), len(sizes)
-    assert [m.name for m in sizes] == [["angular_size"]] * 20 and all(m.header.frame_id == "camera" for m in sizes)
+    assert [m.name for m in sizes] == [["angular_size"]] * 20 and all(m.header.frame_id == "camera_frd" for m in sizes)
     assert [stamp_s(m.header.stamp) for m in sizes] == [stamp_s(m.header.stamp) for m in bearings]
     assert np.max(np.abs(np.array([m.position[0] for m in sizes]) - np.asarray(size_shots))) < 1e-12
     assert status_value(sim_status(diags), "sizes") == "20"

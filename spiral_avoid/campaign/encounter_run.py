@@ -19,7 +19,6 @@ is caught and reported in the run, never raised. Without a fault it flies the sa
 
 from __future__ import annotations
 
-import math
 import time
 import traceback
 from collections.abc import Mapping
@@ -31,6 +30,7 @@ from numpy.typing import NDArray
 
 from spiral_avoid.campaign.faults import FaultCounters, FaultSpec, FaultyPipeline
 from spiral_avoid.core.image_cue import check_cue
+from spiral_avoid.core.outcome import classify
 from spiral_avoid.core.overtaking import is_overtaking
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.pipeline import AvoidancePipeline
@@ -41,7 +41,6 @@ from spiral_avoid.sim.closed_loop import FlightLog, fly
 from spiral_avoid.sim.encounters import Encounter, camera_rng, plant_rng, size_rng
 from spiral_avoid.sim.plant import PlantConfig, QuadrotorPlant
 
-COLLISION_RADIUS_M = 0.25
 OUTCOMES = ("collision", "successful", "unsuccessful")
 
 
@@ -136,13 +135,6 @@ def _where(exc: BaseException) -> str:
     return "".join(traceback.format_exception_only(type(exc), exc)).strip() + at
 
 
-def classify(min_range_m: float, k_s: int | None) -> str:
-    """Table I outcome of a flight."""
-    if not math.isfinite(min_range_m) or min_range_m < COLLISION_RADIUS_M:
-        return "collision"
-    return "successful" if k_s is not None else "unsuccessful"
-
-
 def overtaking_flag(own_state: Any, intruder_pos: NDArray[np.float64], intruder_v: NDArray[np.float64]) -> bool:
     """Ground-truth overtaking cue: the own vehicle overtakes the intruder in the CAR 162(3) /
     ICAO Annex 2 sense (:func:`spiral_avoid.core.overtaking.is_overtaking`), from the true states."""
@@ -220,7 +212,7 @@ class EncounterRunner:
             kind=enc.kind,
             seed=enc.seed,
             avoidance=avoidance,
-            outcome=classify(log.min_range_m, log.k_s),
+            outcome=classify(log.min_range_m, log.k_s is not None),
             min_range_m=log.min_range_m,
             t_min_range_s=log.t_min_range_s,
             k_d=log.k_d,

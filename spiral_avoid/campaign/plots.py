@@ -12,9 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from spiral_avoid.core.outcome import COLLISION_RADIUS_M
 from spiral_avoid.sim.closed_loop import FlightLog
-
-COLLISION_RADIUS_M = 0.25
 
 
 def plot_flight(log: FlightLog, path: Path, *, title: str = "", epsilon: float | None = None) -> Path:

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.decision import Decision, DecisionConfig, decide
 from spiral_avoid.core.errors import InvalidInputError
-from spiral_avoid.core.geometry import Mat3, derotate_bearing
+from spiral_avoid.core.geometry import Mat3, derotate_bearing, mount_from_rpy
 from spiral_avoid.core.guard import CollisionCourseMonitor, GuardConfig, GuardState, closes_height_gap
 from spiral_avoid.core.image_cue import ImageCue, ImageCueConfig, check_cue, image_overtaking_cue
 from spiral_avoid.core.rates import FeatureEstimate, FeatureRateFilter, RateFilterConfig
@@ -65,6 +65,16 @@ class PipelineCounters:
     rejections: list[str] = field(default_factory=list)
 
 
+def _camera_mount(params: Mapping[str, Mapping[str, Any]]) -> Mat3 | None:
+    """The camera mount of the parameters (``camera_mount_rpy_rad``: the feature-ingest stage's, which
+    defaults to the simulator's camera), so every runtime de-rotates through the same mount."""
+    for node in ("feature_ingest", "quadrotor_sim"):
+        rpy = params.get(node, {}).get("camera_mount_rpy_rad")
+        if rpy is not None:
+            return mount_from_rpy(rpy)
+    return None
+
+
 class AvoidancePipeline:
     """Stateful chain for one encounter; ``avoidance=False`` flies regular control only."""
 
@@ -78,7 +88,7 @@ class AvoidancePipeline:
         overtaking_cue: str = "truth",
     ) -> None:
         self.avoidance = avoidance
-        self.mount = mount
+        self.mount = mount if mount is not None else _camera_mount(params)
         self.dt = float(params["vpc_controller"]["control_period_s"])
         self.filter = FeatureRateFilter(RateFilterConfig.from_params(params["feature_ingest"]))
         self.size_filter = SizeRateFilter(SizeFilterConfig.from_params(params["feature_ingest"]))

@@ -63,6 +63,14 @@ class FeatureEstimate:
     decision_gamma_dot: float = 0.0
     rate_std: float = math.inf
 
+    def at(self, t: float) -> tuple[float, float]:
+        """``(sigma, gamma)`` extrapolated with the rates to ``t`` (s, not before :attr:`t`): sigma
+        clipped to [0, pi], gamma wrapped. The same prediction :meth:`FeatureRateFilter.estimate`
+        makes from the filter state, for a consumer that holds only the published estimate (the
+        ``vpc_controller`` node between 10 Hz frames)."""
+        dt = max(0.0, t - self.t)
+        return min(math.pi, max(0.0, self.sigma + self.sigma_dot * dt)), wrap(self.gamma + self.gamma_dot * dt)
+
 
 class ConstantRateKF:
     """Constant-rate Kalman filter [value, rate] for one scalar; ``wrapped`` uses circle-minus innovations."""

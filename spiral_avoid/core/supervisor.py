@@ -133,6 +133,17 @@ class RegularController:
         return thrust, omega
 
 
+SOURCE_VPC = "vpc"
+SOURCE_REGULAR = "regular"
+
+
+def setpoint_source(mode: Mode, note: str = "", fallback: bool = False) -> str:
+    """What flies: :data:`SOURCE_VPC` only while avoiding on the VPC's own command (no supervisor
+    note, not a VPC fallback), else :data:`SOURCE_REGULAR`; the ``frame_id`` of ``setpoint/active``
+    in the graph, in replays and in bags written in-process."""
+    return SOURCE_VPC if mode is Mode.AVOIDING and not note and not fallback else SOURCE_REGULAR
+
+
 @dataclass(frozen=True)
 class SupervisorOutput:
     """One supervisor step: mode, J_psi* (NaN before k_d or when unavailable) and the setpoint."""

@@ -34,8 +34,9 @@ no ground truth, so ``truth`` there means the image cue too (said once at start-
 The decision is taken once per node lifetime; later features are counted and ignored.
 
 Every input passes its gate first (:class:`~spiral_avoid.nodes.conversions.InputGate`): a message whose
-``header.frame_id`` is not the contract's (empty for features, ``base_link`` for attitude, ``ned`` for
-velocity) is rejected (``rejected_<input>_frame``); beyond the topic's rate limit (30 Hz features,
+``header.frame_id`` is not the contract's (empty for features, ``base_link_frd`` for attitude, ``odom_ned``
+for velocity; REP-103 ``base_link`` and ``odom``/``map`` are converted) is rejected
+(``rejected_<input>_frame``); beyond the topic's rate limit (30 Hz features,
 150 Hz attitude and velocity) messages are dropped (``dropped_<input>_flood``) and the input paused.
 """
 

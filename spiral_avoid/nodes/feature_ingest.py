@@ -4,9 +4,14 @@ Subscribes ``/camera/bearing`` (``geometry_msgs/Vector3Stamped``, bearing in the
 non-zero length) and ``/vehicle/attitude`` (``sensor_msgs/Imu``, orientation of body FRD w.r.t.
 NED). Each bearing is paired, after the attitude messages already queued have been taken (see
 :mod:`.input_history`), with the attitude sample nearest its stamp (rejected when none lies
-within ``attitude_max_age_s``), expressed in the body frame through the camera mount, levelled
-with roll and pitch (eq. 19, :func:`~spiral_avoid.core.geometry.derotate_bearing`) and fused by the
-feature-rate filter at the bearing's stamp (:class:`~spiral_avoid.core.rates.FeatureRateFilter`).
+within ``attitude_max_age_s``). When the attitude of the bearing's own instant has not arrived yet
+(it travels simulator -> MAVLink -> bridge -> DDS, the bearing straight over DDS), the bearing waits
+for it, at most ``attitude_wait_s`` (default 50 ms) of wall time, then goes with the nearest older
+sample (``bearings_attitude_late``): so the graph pairs each frame with its own instant's attitude as
+the in-process loop does, whatever the transport's timing. The bearing is then expressed in the body
+frame through the camera mount, levelled with roll and pitch (eq. 19,
+:func:`~spiral_avoid.core.geometry.derotate_bearing`) and fused by the feature-rate filter at the
+bearing's stamp (:class:`~spiral_avoid.core.rates.FeatureRateFilter`).
 
 Subscribes ``/camera/angular_size`` (``sensor_msgs/JointState``, ``name ["angular_size"]``,
 ``position [theta]`` rad, stamped with its bearing's stamp) too, when the camera reports sizes: a
@@ -33,10 +38,11 @@ Publishes ``/avoidance/features`` (``sensor_msgs/JointState``), stamped with the
   ``expansion_std`` (1/s) the standard deviation of the expansion rate.
 
 Every input passes its gate first (:class:`~spiral_avoid.nodes.conversions.InputGate`): a message whose
-``header.frame_id`` is not the contract's (``camera`` for bearings and sizes, ``base_link`` for
-attitude) is rejected (``rejected_<input>_frame``), and beyond the topic's rate limit (30 Hz
-bearings and sizes, 150 Hz attitude; :mod:`~spiral_avoid.nodes.topics`) messages are dropped
-(``dropped_<input>_flood``) and the input paused, so a flood cannot starve the node.
+``header.frame_id`` is not the contract's (``camera_frd`` for bearings and sizes, ``base_link_frd``
+for attitude; the REP-103 frames ``*_optical_frame`` and ``base_link`` are converted into them, see
+:func:`~spiral_avoid.nodes.conversions.to_native`) is rejected (``rejected_<input>_frame``), and beyond
+the topic's rate limit (30 Hz bearings and sizes, 150 Hz attitude; :mod:`~spiral_avoid.nodes.topics`)
+messages are dropped (``dropped_<input>_flood``) and the input paused, so a flood cannot starve the node.
 
 Rejected (nothing published, a ``rejected_*`` counter and a throttled log line): non-finite or
 zero-length bearings, bearings with no attitude near their stamp, bearings older than
@@ -53,13 +59,14 @@ import math
 import sys
 from typing import Any
 
-import numpy as np
 from geometry_msgs.msg import Vector3Stamped
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.core.errors import InvalidInputError
-from spiral_avoid.core.geometry import Mat3, derotate_bearing, rot_pitch, rot_roll, rot_yaw
+from spiral_avoid.core.geometry import Mat3, derotate_bearing, mount_from_rpy
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.rates import FeatureRateFilter, RateFilterConfig
@@ -85,11 +92,6 @@ NODE_NAME = "feature_ingest"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
 
 
-def mount_matrix(roll: float, pitch: float, yaw: float) -> Mat3:
-    """Camera -> body rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` of the mount angles (rad), as the sim uses."""
-    return np.asarray(rot_yaw(yaw) @ rot_pitch(pitch) @ rot_roll(roll), dtype=float)
-
-
 class FeatureIngestNode(Node):
     """The feature-ingest stage as a node; ``kwargs`` go to :class:`rclpy.node.Node` (context, overrides)."""
 
@@ -103,16 +105,20 @@ class FeatureIngestNode(Node):
             LOCAL,
             {
                 "attitude_max_age_s": 0.2,
+                "attitude_wait_s": 0.05,
                 "bearing_max_age_s": 5.0 * image_period,
                 "camera_mount_rpy_rad": mount_default,
                 "diagnostics_period_s": 1.0,
             },
         )
         self.attitude_max_age_s = float(local["attitude_max_age_s"])
+        self.attitude_wait_s = float(local["attitude_wait_s"])
+        self._waiting: tuple[float, tuple[float, float, float]] | None = None
+        """A bearing (stamp s, camera-frame vector) waiting for the attitude of its instant (``wait_timer``)."""
         self.bearing_max_age_s = float(local["bearing_max_age_s"])
         self.max_ahead_s = image_period
         rpy = [float(v) for v in local["camera_mount_rpy_rad"]]
-        self.mount: Mat3 | None = mount_matrix(*rpy) if any(rpy) else None
+        self.mount: Mat3 | None = mount_from_rpy(rpy)
         self.filter = FeatureRateFilter(RateFilterConfig.from_params(self.params))
         self.size_filter = SizeRateFilter(SizeFilterConfig.from_params(self.params))
         self.sizes: StampedHistory[tuple[float, float]] = StampedHistory()
@@ -138,6 +144,13 @@ class FeatureIngestNode(Node):
         self.bearing_sub = gated_subscription(
             self, h, g, "bearing", topics.CAMERA_BEARING, Vector3Stamped, self.on_bearing
         )
+        # A bearing whose instant's attitude has not arrived yet (it travels sim -> MAVLink -> bridge -> DDS,
+        # the bearing sim -> DDS) waits for it on the wall clock, at most attitude_wait_s.
+        self.wait_timer = self.create_timer(
+            max(self.attitude_wait_s, 1e-3), self._on_wait_expired, callback_group=g,
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
+        self.wait_timer.cancel()
 
     def on_attitude(self, msg: Imu) -> None:
         """Store a checked attitude sample."""
@@ -145,6 +158,23 @@ class FeatureIngestNode(Node):
         if a is not None:
             self.attitudes.add(a)
             self.health.count("attitudes_received")
+            waiting = self._waiting
+            if waiting is not None and a.t >= waiting[0] - SNAP_S:
+                self._release_waiting()
+
+    def _on_wait_expired(self) -> None:
+        if self._waiting is not None:
+            self.health.count("bearings_attitude_late")
+            self._release_waiting()
+
+    def _release_waiting(self) -> None:
+        waiting, self._waiting = self._waiting, None
+        self.wait_timer.cancel()
+        if waiting is not None:
+            try:
+                self._derotate(waiting[0], waiting[1])
+            except Exception as exc:  # never let one bad frame take the node down
+                self.health.reject("internal_error", f"{type(exc).__name__}: {exc}")
 
     def on_size(self, msg: JointState) -> None:
         """Keep a checked size for its bearing; fuse it at once if that bearing was already published."""
@@ -211,6 +241,18 @@ class FeatureIngestNode(Node):
             self.health.reject("stale_bearing", f"bearing stamp {t:.3f} s vs node time {now:.3f} s")
             return
         take_pending((self.attitude_sub, self.size_sub))  # this instant's attitude and size may be queued behind it
+        if self._waiting is not None:  # the previous frame still waits: it goes with what there is
+            self.health.count("bearings_attitude_late")
+            self._release_waiting()
+        latest = self.attitudes.latest
+        if self.attitude_wait_s > 0.0 and (latest is None or latest.t < t - SNAP_S):
+            self._waiting = (t, p)
+            self.wait_timer.reset()
+            return
+        self._derotate(t, p)
+
+    def _derotate(self, t: float, p: tuple[float, float, float]) -> None:
+        """De-rotate the bearing ``p`` (camera frame) of instant ``t`` with the nearest attitude; publish."""
         try:
             att = self.attitudes.nearest(t, self.attitude_max_age_s)
         except InvalidInputError as exc:

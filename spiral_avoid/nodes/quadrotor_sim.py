@@ -62,7 +62,10 @@ Start-up sequencing (phases, reported on ``/diagnostics`` as ``phase``)
     2. ``preroll``: sim time runs, the MAVLink link works, but the vehicle is parked in the trimmed
        initial state of the encounter (the plant is not stepped, so no disturbance is drawn) and
        the camera and the intruder are off. It lasts until the autopilot is armed in OFFBOARD
-       (``wait_for_offboard``) and then ``preroll_settle_s`` more.
+       (``wait_for_offboard``) and then ``preroll_settle_s`` more, and until every node of
+       ``wait_for_nodes`` reports ``inputs_ready`` (each required input received once: the DDS match
+       of, e.g., the bridge's attitude with ``feature_ingest`` can take longer than the handshake on a
+       busy machine, and a first frame without an attitude changes the decision).
     3. ``running``: the encounter clock starts at that step, ``encounter_start_s`` (a multiple of
        the control period); encounter time = sim time - ``encounter_start_s``. Camera frames are
        taken at encounter steps 0, 4, 8, ... exactly as in-process.
@@ -108,7 +111,7 @@ from std_msgs.msg import Float64, String
 
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
-from spiral_avoid.core.supervisor import RegularController, SupervisorConfig
+from spiral_avoid.core.outcome import MinRange
 from spiral_avoid.mavlink.autopilot import MC_YAWRATE_MAX_RADPS, OffboardAutopilot, Parameter, constant_parameter
 from spiral_avoid.mavlink.codec import DEFAULT_THRUST_FULL_SCALE_N
 from spiral_avoid.mavlink.signing import SigningConfig, config_from_params
@@ -131,8 +134,8 @@ from spiral_avoid.nodes.conversions import (
     time_msg,
 )
 from spiral_avoid.nodes.mavlink_bridge import declare_regular_control
+from spiral_avoid.nodes.naming import status_name
 from spiral_avoid.sim.camera import CameraConfig, SphericalCamera
-from spiral_avoid.sim.closed_loop import segment_min_distance
 from spiral_avoid.sim.encounters import (
     KINDS,
     Encounter,
@@ -143,9 +146,9 @@ from spiral_avoid.sim.encounters import (
     size_rng,
 )
 from spiral_avoid.sim.plant import PlantConfig, QuadrotorPlant
+from spiral_avoid.sim.vehicle import SimVehicle, clock_due_after_data
 
 NODE_NAME = "quadrotor_sim"
-COLLISION_RADIUS_M = 0.25
 _HOLD_REPUBLISH_S = 0.05
 """Wall period of re-publishing a held ``/clock`` (waiting and finished phases)."""
 
@@ -189,89 +192,6 @@ LOCAL_DEFAULTS: dict[str, Any] = {
     "diagnostics_period_s": 1.0,
 }
 """Defaults of the simulator's own parameters (specs in :mod:`spiral_avoid.core.local_params`)."""
-
-
-def clock_due_after_data(step_at: float, data_out_at: float, clock_delay_s: float) -> tuple[float, bool]:
-    """Wall time (s) to publish an instant's ``/clock``, and whether it was held back for its data.
-
-    On the wall schedule, ``step_at + clock_delay_s``, not after the step's work: how long the
-    publishing took must not move the instant every sim-time timer of the graph fires at. But never
-    less than half the delay after the data went out (``data_out_at``; a step that started late), so
-    the telemetry and the frame of ``t_k`` still reach the nodes before ``/clock = t_k``.
-    """
-    due = step_at + clock_delay_s
-    earliest = data_out_at + 0.5 * clock_delay_s
-    return (earliest, True) if earliest > due + 1e-9 else (due, False)  # 1 ns: rounding is not lateness
-
-
-class SimVehicle:
-    """The plant as the MAVLink server's :class:`~spiral_avoid.mavlink.sitl.VehicleLike`.
-
-    ``landed`` is always False: the plant has no ground and spawns in the air.
-
-    ``apply_setpoint`` only stores the command; :meth:`step` flies it for one control period, or,
-    when the autopilot has no active setpoint, the vehicle's own controller: the project's regular
-    control (:class:`~spiral_avoid.core.supervisor.RegularController`: altitude and heading hold),
-    restarted (current altitude and heading) whenever it takes over from an offboard setpoint.
-    """
-
-    def __init__(self, plant: QuadrotorPlant, hold: SupervisorConfig) -> None:
-        self.plant = plant
-        self.regular = RegularController(hold)
-        self.command: tuple[float, float] | None = None
-        self._offboard = False
-        self.body_rates = (0.0, 0.0, 0.0)
-        self.offboard_steps = 0
-        self.own_steps = 0
-        self.landed = False
-
-    def telemetry(self) -> tuple[float, ...]:
-        p = self.plant
-        s = p.state
-        pos, vel = s.position, s.velocity
-        return (
-            s.roll,
-            s.pitch,
-            s.yaw,
-            *self.body_rates,
-            float(pos[0]),
-            float(pos[1]),
-            float(pos[2]),
-            float(vel[0]),
-            float(vel[1]),
-            float(vel[2]),
-        )
-
-    def apply_setpoint(self, thrust_n: float | None, yaw_rate: float | None) -> None:
-        self.command = None if thrust_n is None or yaw_rate is None else (float(thrust_n), float(yaw_rate))
-
-    def step(self, dt: float) -> tuple[float, float]:
-        """Fly one control period; returns the command flown (N, rad/s)."""
-        p = self.plant
-        before = p.state
-        if self.command is not None:
-            cmd = self.command
-            self._offboard = True
-            self.offboard_steps += 1
-        else:
-            if self._offboard:
-                self.regular.reset(None)
-                self._offboard = False
-            cmd = self.regular.command(p.vertical_speed, before.yaw, dt)
-            self.own_steps += 1
-        p.step(cmd[0], cmd[1], dt)
-        after = p.state
-        # Body (FRD) rates from the Euler-angle rates over the step (ZYX kinematics).
-        phi, theta = after.roll, after.pitch
-        phi_dot = (after.roll - before.roll) / dt
-        theta_dot = (after.pitch - before.pitch) / dt
-        psi_dot = after.yaw_rate
-        self.body_rates = (
-            phi_dot - psi_dot * math.sin(theta),
-            theta_dot * math.cos(phi) + psi_dot * math.sin(phi) * math.cos(theta),
-            -theta_dot * math.sin(phi) + psi_dot * math.cos(phi) * math.cos(theta),
-        )
-        return cmd
 
 
 def mavlink_senders(local: dict[str, Any]) -> tuple[tuple[Sender, ...], tuple[Sender, ...]]:
@@ -396,11 +316,15 @@ class QuadrotorSimNode(Node):
         except ParameterError as exc:  # a timestamp file that cannot be written or is in use
             raise NodeConfigError(f"{NODE_NAME}: {exc}") from exc
 
-        self.wait_for_nodes = tuple(n.strip().lstrip("/") for n in str(local["wait_for_nodes"]).split(",") if n.strip())
+        # status names on the shared /diagnostics are fully qualified: resolve the names in this node's namespace
+        self.wait_for_nodes = tuple(status_name(self.get_namespace(), n.strip())
+                                    for n in str(local["wait_for_nodes"]).split(",") if n.strip())
         self._seen_nodes: set[str] = set()
+        self._inputs_ready: dict[str, bool] = {}
         self._lock = threading.Lock()
         self.phase = Phase.WAITING_FOR_NODES if self.wait_for_nodes else Phase.PREROLL
         self.start_reason = ""
+        self._unready_logged = False
         self.k = 0  # sim steps since sim time 0
         self.k_enc = 0  # encounter steps since the encounter start
         self.encounter_start_s: float | None = None
@@ -411,10 +335,9 @@ class QuadrotorSimNode(Node):
         """Instants published on /sim/own/pose, /sim/intruder/pose and /sim/range (one message each)."""
         self.overruns = 0
         self.max_lateness_s = 0.0
-        self.min_range_m = math.inf
-        self.t_min_range_s = math.nan
+        self.range_track = MinRange()
+        """Minimum range and its time over the encounter (core/outcome: the campaign's definition)."""
         self.range_m = math.nan
-        self._prev_rel: NDArray[np.float64] | None = None
         self._offboard_since: float | None = None
         self._t_wall0 = time.monotonic()
         self._run_wall0: float | None = None
@@ -494,7 +417,16 @@ class QuadrotorSimNode(Node):
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         with self._lock:
             for st in msg.status:
-                self._seen_nodes.add(str(st.name).lstrip("/"))
+                name = str(st.name).lstrip("/")
+                self._seen_nodes.add(name)
+                ready = next((kv.value for kv in st.values if kv.key == "inputs_ready"), None)
+                if ready is not None:
+                    self._inputs_ready[name] = ready == "true"
+
+    def unready_nodes(self) -> list[str]:
+        """Nodes of ``wait_for_nodes`` whose last report says a required input never arrived (``inputs_ready``)."""
+        with self._lock:
+            return [n for n in self.wait_for_nodes if not self._inputs_ready.get(n, True)]
 
     def missing_nodes(self) -> list[str]:
         """Nodes of ``wait_for_nodes`` that have not reported on /diagnostics yet."""
@@ -634,7 +566,15 @@ class QuadrotorSimNode(Node):
                 self._offboard_since = t
                 logger(self).info(f"autopilot armed in OFFBOARD at sim t={t:.3f} s")
             if t - self._offboard_since >= float(self.local["preroll_settle_s"]) - 1e-9:
-                self.start_reason = self.start_reason or "armed in OFFBOARD"
+                unready = self.unready_nodes()
+                if unready and not (timeout > 0.0 and time.monotonic() - self._t_wall0 > timeout):
+                    if not self._unready_logged:
+                        self._unready_logged = True
+                        logger(self).info(f"waiting for the inputs of {', '.join(unready)} (inputs_ready false)")
+                    return False
+                self.start_reason = self.start_reason or (
+                    "armed in OFFBOARD" if not unready else f"timeout waiting for the inputs of {', '.join(unready)}"
+                )
                 return True
             return False
         self._offboard_since = None
@@ -662,7 +602,7 @@ class QuadrotorSimNode(Node):
         logger(self).info(
             f"encounter finished at t={self.encounter_time_s:.3f} s: minimum range {self.min_range_m:.3f} m "
             f"at t={self.t_min_range_s:.3f} s"
-            + (" (COLLISION)" if self.min_range_m < COLLISION_RADIUS_M else " (no collision)")
+            + (" (COLLISION)" if self.range_track.collided else " (no collision)")
         )
 
     def _set_phase(self, phase: Phase) -> None:
@@ -672,6 +612,16 @@ class QuadrotorSimNode(Node):
 
     # --- outputs -----------------------------------------------------------------------------------
 
+    @property
+    def min_range_m(self) -> float:
+        """Minimum range of the encounter so far, m (inf before its first instant)."""
+        return self.range_track.min_range_m
+
+    @property
+    def t_min_range_s(self) -> float:
+        """Encounter time of :attr:`min_range_m`, s."""
+        return self.range_track.t_min_range_s
+
     def _publish_instant(self) -> None:
         """Ground truth, range and (every T_i) the camera frame of the current instant."""
         t_enc = self.encounter_time_s
@@ -680,14 +630,7 @@ class QuadrotorSimNode(Node):
         intr = self._intruder_p0 + self._intruder_v * t_enc
         rel = intr - s.position
         rng = float(np.linalg.norm(rel))
-        if self._prev_rel is None:
-            if rng < self.min_range_m:
-                self.min_range_m, self.t_min_range_s = rng, t_enc
-        else:
-            d, frac = segment_min_distance(self._prev_rel, rel)
-            if d < self.min_range_m:
-                self.min_range_m, self.t_min_range_s = d, t_enc - self.period_s + frac * self.period_s
-        self._prev_rel = rel
+        self.range_track.add(t_enc, float(rel[0]), float(rel[1]), float(rel[2]))
         self.range_m = rng
         final = bool(self.steps) and self.k_enc >= self.steps
         if self.k_enc % self.camera.decimation == 0 and not final:
@@ -697,13 +640,13 @@ class QuadrotorSimNode(Node):
             self.sizes += 1
             bm = Vector3Stamped()
             bm.header.stamp = stamp
-            bm.header.frame_id = "camera"
+            bm.header.frame_id = topics.CAMERA_FRAME
             bm.vector.x, bm.vector.y, bm.vector.z = float(b[0]), float(b[1]), float(b[2])
             self.bearing_pub.publish(bm)
             self.frames += 1
         own = PoseStamped()
         own.header.stamp = stamp
-        own.header.frame_id = "ned"
+        own.header.frame_id = topics.WORLD_FRAME
         own.pose.position.x, own.pose.position.y, own.pose.position.z = (float(v) for v in s.position)
         q = quaternion_from_euler(s.roll, s.pitch, s.yaw)
         o = own.pose.orientation
@@ -711,7 +654,7 @@ class QuadrotorSimNode(Node):
         self.own_pub.publish(own)
         im = PoseStamped()
         im.header.stamp = stamp
-        im.header.frame_id = "ned"
+        im.header.frame_id = topics.WORLD_FRAME
         im.pose.position.x, im.pose.position.y, im.pose.position.z = (float(v) for v in intr)
         im.pose.orientation.w = 1.0
         self.intruder_pub.publish(im)
@@ -783,7 +726,7 @@ class QuadrotorSimNode(Node):
             range_m=f"{self.range_m:.4f}",
             min_range_m=repr(self.min_range_m),
             t_min_range_s=repr(self.t_min_range_s),
-            collision=str(self.min_range_m < COLLISION_RADIUS_M).lower(),
+            collision=str(self.range_track.collided).lower(),
             waiting_for=",".join(self.missing_nodes()) if self.phase is Phase.WAITING_FOR_NODES else "",
         )
 

@@ -41,9 +41,10 @@ Without a reference (before k_d) or with stale inputs nothing is published; the 
 has) is a fallback like a failed one, counted as ``vpc_degenerate`` too.
 
 Every input passes its gate first (:class:`~spiral_avoid.nodes.conversions.InputGate`): a message whose
-``header.frame_id`` is not the contract's (empty for reference and features, ``base_link`` for
-attitude, ``ned`` for velocity) is rejected (``rejected_<input>_frame``); beyond the topic's rate
-limit (5 Hz reference, 30 Hz features, 150 Hz attitude and velocity) messages are dropped
+``header.frame_id`` is not the contract's (empty for reference and features, ``base_link_frd``
+for attitude, ``odom_ned`` for velocity; REP-103 ``base_link`` and ``odom``/``map`` are converted) is
+rejected (``rejected_<input>_frame``); beyond the topic's rate limit (5 Hz reference, 30 Hz features,
+150 Hz attitude and velocity) messages are dropped
 (``dropped_<input>_flood``) and the input paused, so a flood costs the 40 Hz loop a few messages
 per tick at most.
 """
@@ -96,13 +97,6 @@ from spiral_avoid.nodes.input_history import StampedHistory, take_pending
 NODE_NAME = "vpc_controller"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
 SOLVE_TIME_WINDOW = 400  # solves kept for the min/median/max in /diagnostics (10 s at 40 Hz)
-
-
-def predict_features(f: FeatureEstimate, t: float) -> tuple[float, float]:
-    """Features of ``f`` extrapolated with their rates to time ``t`` (s): (sigma in [0, pi], gamma wrapped)."""
-    dt = max(0.0, t - f.t)
-    sigma = min(math.pi, max(0.0, f.sigma + f.sigma_dot * dt))
-    return sigma, wrap(f.gamma + f.gamma_dot * dt)
 
 
 class VPCControllerNode(Node):
@@ -234,7 +228,7 @@ class VPCControllerNode(Node):
         if self._used_reference is not ref:  # a new reference: no warm start from the old one
             self.vpc.reset()
             self._used_reference = ref
-        sigma, gamma = predict_features(f, now)
+        sigma, gamma = f.at(now)
         x = np.array([vel[1], wrap(att.yaw), att.yaw_rate, sigma, gamma])
         s_ref = (ref.sigma_ref, ref.gamma_ref)
         res = self.vpc.step(x, s_ref)

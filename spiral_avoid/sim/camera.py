@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
-from spiral_avoid.core.geometry import Features, rot_pitch, rot_roll, rot_yaw, unit_to_features
+from spiral_avoid.core.geometry import Features, mount_matrix, rot_pitch, rot_roll, rot_yaw, unit_to_features
 
 Vec3 = NDArray[np.float64]
 Mat3 = NDArray[np.float64]
@@ -72,11 +72,6 @@ class CameraConfig:
             )
         except KeyError as exc:
             raise ParameterError(f"quadrotor_sim: missing camera parameter {exc}") from exc
-
-
-def mount_matrix(roll: float, pitch: float, yaw: float) -> Mat3:
-    """Camera -> body rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` of the mount angles, rad."""
-    return rot_yaw(yaw) @ rot_pitch(pitch) @ rot_roll(roll)
 
 
 def body_to_ned(roll: float, pitch: float, yaw: float) -> Mat3:

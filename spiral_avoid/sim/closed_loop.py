@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from spiral_avoid.core.decision import Decision
 from spiral_avoid.core.image_cue import ImageCue
+from spiral_avoid.core.outcome import segment_min
 from spiral_avoid.core.pipeline import AvoidancePipeline, PipelineCounters
 from spiral_avoid.core.supervisor import Mode
 
@@ -116,20 +117,6 @@ class FlightLog:
         }
 
 
-def segment_min_distance(d0: NDArray[np.float64], d1: NDArray[np.float64]) -> tuple[float, float]:
-    """Minimum of |d0 + s (d1 - d0)| for s in [0, 1]; returns (distance, s)."""
-    return _segment_min(float(d0[0]), float(d0[1]), float(d0[2]), float(d1[0]), float(d1[1]), float(d1[2]))
-
-
-def _segment_min(a0: float, a1: float, a2: float, c0: float, c1: float, c2: float) -> tuple[float, float]:
-    """:func:`segment_min_distance` of a = (a0, a1, a2), c = (c0, c1, c2). Scalar arithmetic: this
-    runs every control period of every campaign flight, where numpy's per-call cost dominates."""
-    b0, b1, b2 = c0 - a0, c1 - a1, c2 - a2
-    den = b0 * b0 + b1 * b1 + b2 * b2
-    s = 0.0 if den < 1e-18 else min(1.0, max(0.0, -(a0 * b0 + a1 * b1 + a2 * b2) / den))
-    return math.sqrt((a0 + s * b0) ** 2 + (a1 + s * b1) ** 2 + (a2 + s * b2) ** 2), s
-
-
 class _Navigation(Protocol):
     def navigation(self) -> tuple[float, float, float, float, float, float]: ...
 
@@ -187,7 +174,7 @@ def fly(
         i0, i1, i2 = p00 + v0 * t, p01 + v1 * t, p02 + v2 * t
         q0, q1, q2 = i0 - pn, i1 - pe, i2 - pd
         if k > 0:
-            d, frac = _segment_min(r0, r1, r2, q0, q1, q2)
+            d, frac = segment_min(r0, r1, r2, q0, q1, q2)
             if d < log.min_range_m:
                 log.min_range_m, log.t_min_range_s = d, t - dt + frac * dt
         else:
