@@ -13,11 +13,11 @@ shared by every vehicle of the domain, so its consumers match statuses by the no
 name, see :func:`spiral_avoid.nodes.naming.status_name`).
 
 Input contract beyond the type (checked by every subscriber that uses
-:class:`~spiral_avoid.nodes.conversions.InputGate`, before any parsing):
+:class:`~spiral_avoid.nodes.input_gate.InputGate`, before any parsing):
 
 - ``frame_ids``: the native ``header.frame_id`` values a message may carry (the first is the one
   publishers set), and ``ros_frames``: the ROS-convention frames converted into ``frame_ids[0]`` at
-  parse time (:func:`~spiral_avoid.nodes.conversions.to_native`, the same
+  parse time (:func:`~spiral_avoid.nodes.native_frames.to_native`, the same
   :mod:`spiral_avoid.core.frames` functions in the nodes and in replay). Names follow REP-103/105 and
   PX4's ROS 2 convention: native body ``base_link_frd`` (FRD), world ``odom_ned`` (NED), camera
   ``camera_frd``; converted: an attitude in ``base_link`` (FLU body w.r.t. ENU), a velocity or pose in
@@ -210,9 +210,16 @@ def latched_qos() -> QoSProfile:
     )
 
 
+PUBLISHER_DEPTH = 100
+"""History the project's stream publishers keep (2.5 s at 40 Hz): a reliable reader that falls behind
+(the launcher's monitor or the recorder on a loaded machine) still gets every message once it catches
+up, where a depth of 5 lost 48 of 321 pose instants in one loaded run. The nodes' own subscriptions
+keep their small depth (:func:`subscription_qos`), so a controller never works through a backlog."""
+
+
 def qos_for(topic: Topic) -> QoSProfile:
     """The QoS the project's publishers of ``topic`` offer (and its own tools subscribe with)."""
-    return latched_qos() if topic.latched else stream_qos(topic)
+    return latched_qos() if topic.latched else stream_qos(topic, depth=PUBLISHER_DEPTH)
 
 
 SENSOR_INPUTS = frozenset({"camera/bearing", "camera/angular_size", "vehicle/attitude", "vehicle/velocity"})
