@@ -30,9 +30,10 @@ from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu, JointState
 
+from spiral_avoid.core.geometry import quaternion_from_euler
 from spiral_avoid.domain_lock import claim_domain
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.conversions import quaternion_from_euler, time_msg
+from spiral_avoid.nodes.stamps import time_msg
 
 # Read by rclpy.init (not at import): set before any context of this process is initialised.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"

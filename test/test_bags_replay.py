@@ -176,7 +176,7 @@ def test_features_in_flight_and_replay_bags_carry_the_decision_rates(flight: tup
     decision rates, as in-process, and not on the controller's fast rates, and sees the same sizes."""
     from spiral_avoid.core.decision import DecisionConfig, decide
     from spiral_avoid.core.params import load_params
-    from spiral_avoid.nodes.conversions import parse_features, parse_features_size
+    from spiral_avoid.nodes.messages import parse_features, parse_features_size
 
     bag_path, log = flight
     code, _, err = replay([str(bag_path), "--out", str(tmp_path / "out")], capsys)

@@ -98,7 +98,7 @@ def test_the_node_derotates_through_the_same_mount(
     t = 3.0
     h.set_time(t, wait_for=[node])
     h.publish_attitude(t, *ATTITUDE)
-    assert h.spin_until(lambda: node.attitudes.latest is not None)
+    assert h.spin_until(lambda: node.attitudes.latest() is not None)
     h.publish_bearing(t, camera_bearing())
     assert h.spin_until(lambda: len(feats) >= 1)
     pipe = AvoidancePipeline(params_with_mount(MOUNT)).on_frame(t, camera_bearing(), ATTITUDE[0], ATTITUDE[1])

@@ -25,7 +25,7 @@ from node_harness import ROOT, Harness, sim_time_overrides, stamp_s
 from sensor_msgs.msg import JointState
 
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.conversions import joint_state, vpc_output_names
+from spiral_avoid.nodes.messages import joint_state, vpc_output_names
 from spiral_avoid.nodes.resolution_supervisor import WATCHED_NODES, NodeLiveness, ResolutionSupervisorNode
 
 T_S = 0.025

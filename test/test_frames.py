@@ -16,7 +16,7 @@ import random
 import pytest
 
 from spiral_avoid.core import frames
-from spiral_avoid.nodes.conversions import euler_from_quaternion, quaternion_from_euler
+from spiral_avoid.core.geometry import euler_from_quaternion, quaternion_from_euler
 
 D = math.radians
 

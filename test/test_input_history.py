@@ -13,8 +13,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
+from spiral_avoid.core.history import SNAP_S, StampedHistory
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.input_history import SNAP_S, StampedHistory, take_pending
+from spiral_avoid.nodes.input_history import take_pending
 from spiral_avoid.nodes.vpc_controller import VPCControllerNode
 
 # --- StampedHistory ---------------------------------------------------------------------------------

@@ -19,7 +19,7 @@ from spiral_avoid.mavlink.avoidance_report import (
     TextReport,
 )
 from spiral_avoid.mavlink.client import LinkState, OffboardClient, SendResult
-from spiral_avoid.mavlink.codec import MavlinkEncoder
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
 from spiral_avoid.mavlink.sitl import ROUTE_MAX_PER_S, SitlMavlinkServer
 from spiral_avoid.mavlink.testing import StubVehicle, run_until
 

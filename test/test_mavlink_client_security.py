@@ -20,7 +20,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from spiral_avoid.mavlink.autopilot import OffboardAutopilot
 from spiral_avoid.mavlink.client import ClientUpdate, LinkState, OffboardClient, RateLimitedLog, Reject, SendResult
-from spiral_avoid.mavlink.codec import MAV_STATE_CRITICAL, DatagramDecoder, MavlinkEncoder
+from spiral_avoid.mavlink.constants import MAV_STATE_CRITICAL
+from spiral_avoid.mavlink.datagram import DatagramDecoder
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
 from spiral_avoid.mavlink.sitl import SitlMavlinkServer
 from spiral_avoid.mavlink.testing import StubVehicle, run_until
 

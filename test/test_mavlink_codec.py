@@ -10,19 +10,34 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from spiral_avoid.mavlink import codec
-from spiral_avoid.mavlink.codec import (
-    SETPOINT_TYPE_MASK,
-    AttitudeSetpoint,
-    DatagramDecoder,
-    DecodeError,
-    DecodeStats,
-    MavlinkEncoder,
-    StatusTextAssembler,
-    decode_datagram,
+from spiral_avoid.mavlink.constants import LEGACY_TYPE_MASK, SETPOINT_TYPE_MASK
+from spiral_avoid.mavlink.datagram import DatagramDecoder, DecodeStats, decode_datagram
+from spiral_avoid.mavlink.decoders import (
+    decode_attitude,
+    decode_command_ack,
+    decode_command_long,
+    decode_heartbeat,
+    decode_local_position_ned,
     decode_message,
     decode_set_attitude_target,
+    decode_set_mode,
+    decode_statustext,
 )
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
+from spiral_avoid.mavlink.px4_modes import px4_custom_mode, split_px4_custom_mode
+from spiral_avoid.mavlink.records import (
+    Attitude,
+    AttitudeSetpoint,
+    CommandAck,
+    CommandLong,
+    DecodeError,
+    Heartbeat,
+    LocalPosition,
+    SetMode,
+    StatusText,
+    setpoint_kind,
+)
+from spiral_avoid.mavlink.statustext import StatusTextAssembler
 
 F32_EPS = float(np.finfo(np.float32).eps)
 
@@ -96,12 +111,12 @@ def test_set_attitude_target_carries_the_attitude(roll: float, pitch: float, yaw
 @pytest.mark.parametrize(
     ("type_mask", "kind"),
     [
-        (codec.SETPOINT_TYPE_MASK, "attitude"),
+        (SETPOINT_TYPE_MASK, "attitude"),
         (0, "attitude"),  # attitude and all rates: PX4 takes the attitude branch
-        (codec.SETPOINT_TYPE_MASK | 4 | 64, "attitude"),  # yaw rate and throttle ignored: still an attitude setpoint
+        (SETPOINT_TYPE_MASK | 4 | 64, "attitude"),  # yaw rate and throttle ignored: still an attitude setpoint
         (128, "body_rate"),  # attitude ignored, all three rates in use
         (128 | 4, "body_rate"),  # roll and pitch rates in use suffice
-        (codec.LEGACY_TYPE_MASK, "none"),  # 131: PX4 publishes nothing
+        (LEGACY_TYPE_MASK, "none"),  # 131: PX4 publishes nothing
         (128 | 1, "none"),  # only the pitch rate: nothing
         (128 | 2 | 4, "none"),
         (0xFF, "none"),
@@ -109,7 +124,7 @@ def test_set_attitude_target_carries_the_attitude(roll: float, pitch: float, yaw
 )
 def test_setpoint_kind_follows_px4(type_mask: int, kind: str) -> None:
     """``mavlink_receiver.cpp``: attitude if not ATTITUDE_IGNORE, else body rates if roll and pitch rates."""
-    assert codec.setpoint_kind(type_mask) == kind
+    assert setpoint_kind(type_mask) == kind
 
 
 @pytest.mark.parametrize(
@@ -172,8 +187,8 @@ def test_out_of_range_thrust_and_wrong_types_are_rejected() -> None:
 @pytest.mark.parametrize("armed", [False, True])
 def test_heartbeat_px4_custom_mode(mode: str, main: int, sub: int, custom: int, mavutil_name: str, armed: bool) -> None:
     frame = MavlinkEncoder(1, 1).autopilot_heartbeat(armed=armed, mode=mode, system_status=4)
-    hb = codec.decode_heartbeat(one(frame))
-    assert isinstance(hb, codec.Heartbeat)
+    hb = decode_heartbeat(one(frame))
+    assert isinstance(hb, Heartbeat)
     assert hb.mav_type == mavlink2.MAV_TYPE_QUADROTOR
     assert hb.autopilot == mavlink2.MAV_AUTOPILOT_PX4
     assert hb.custom_mode == custom
@@ -182,7 +197,7 @@ def test_heartbeat_px4_custom_mode(mode: str, main: int, sub: int, custom: int, 
     assert bool(hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED) is armed
     assert hb.armed is armed
     assert mavutil.interpret_px4_mode(hb.base_mode, hb.custom_mode) == mavutil_name
-    assert codec.split_px4_custom_mode(codec.px4_custom_mode(main, sub)) == (main, sub)
+    assert split_px4_custom_mode(px4_custom_mode(main, sub)) == (main, sub)
 
 
 def test_non_px4_heartbeat_has_no_mode_name() -> None:
@@ -193,16 +208,16 @@ def test_non_px4_heartbeat_has_no_mode_name() -> None:
         custom_mode=0,
         system_status=4,
     )
-    hb = codec.decode_heartbeat(one(frame))
-    assert isinstance(hb, codec.Heartbeat) and hb.mode is None and not hb.armed
+    hb = decode_heartbeat(one(frame))
+    assert isinstance(hb, Heartbeat) and hb.mode is None and not hb.armed
 
 
 # --- telemetry, commands, acks, statustext --------------------------------------------------------
 def test_attitude_and_local_position_round_trip() -> None:
     enc = MavlinkEncoder(1, 1)
-    att = codec.decode_attitude(one(enc.attitude(1000, 0.1, -0.2, 3.0, 0.01, -0.02, 0.17)))
-    pos = codec.decode_local_position_ned(one(enc.local_position_ned(1001, 1.0, -2.0, -10.0, 0.1, 0.0, -0.5)))
-    assert isinstance(att, codec.Attitude) and isinstance(pos, codec.LocalPosition)
+    att = decode_attitude(one(enc.attitude(1000, 0.1, -0.2, 3.0, 0.01, -0.02, 0.17)))
+    pos = decode_local_position_ned(one(enc.local_position_ned(1001, 1.0, -2.0, -10.0, 0.1, 0.0, -0.5)))
+    assert isinstance(att, Attitude) and isinstance(pos, LocalPosition)
     assert att.time_boot_ms == 1000 and pos.time_boot_ms == 1001
     assert np.allclose(
         [att.roll, att.pitch, att.yaw, att.rollspeed, att.pitchspeed, att.yawspeed],
@@ -211,40 +226,40 @@ def test_attitude_and_local_position_round_trip() -> None:
         atol=0,
     )
     assert np.allclose([pos.x, pos.y, pos.z, pos.vx, pos.vy, pos.vz], [1, -2, -10, 0.1, 0, -0.5], rtol=F32_EPS, atol=0)
-    bad = codec.decode_attitude(one(enc.attitude(1, math.nan, 0, 0, 0, 0, 0)))
+    bad = decode_attitude(one(enc.attitude(1, math.nan, 0, 0, 0, 0, 0)))
     assert isinstance(bad, DecodeError) and "non-finite" in bad.reason
 
 
 def test_commands_round_trip() -> None:
     enc = MavlinkEncoder(1, 191)
-    arm = codec.decode_command_long(one(enc.arm_disarm(True, target_system=1, target_component=1, force=True)))
-    assert isinstance(arm, codec.CommandLong)
+    arm = decode_command_long(one(enc.arm_disarm(True, target_system=1, target_component=1, force=True)))
+    assert isinstance(arm, CommandLong)
     assert arm.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM == 400
     assert arm.params[:2] == (1.0, 21196.0) and (arm.src_system, arm.src_component) == (1, 191)
-    setm = codec.decode_command_long(one(enc.set_mode_command("HOLD", confirmation=2)))
-    assert isinstance(setm, codec.CommandLong)
+    setm = decode_command_long(one(enc.set_mode_command("HOLD", confirmation=2)))
+    assert isinstance(setm, CommandLong)
     assert setm.command == mavlink2.MAV_CMD_DO_SET_MODE == 176
     assert setm.params[:3] == (1.0, 4.0, 3.0) and setm.confirmation == 2
-    legacy = codec.decode_set_mode(one(enc.set_mode("OFFBOARD", target_system=1)))
-    assert isinstance(legacy, codec.SetMode)
+    legacy = decode_set_mode(one(enc.set_mode("OFFBOARD", target_system=1)))
+    assert isinstance(legacy, SetMode)
     assert legacy.custom_mode == 6 << 16 and legacy.base_mode & 1
-    ack = codec.decode_command_ack(one(enc.command_ack(176, 1, target_system=1, target_component=191)))
-    assert ack == codec.CommandAck(176, mavlink2.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0, 1, 191)
+    ack = decode_command_ack(one(enc.command_ack(176, 1, target_system=1, target_component=191)))
+    assert ack == CommandAck(176, mavlink2.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0, 1, 191)
 
 
 def test_statustext_short_and_chunked() -> None:
     enc = MavlinkEncoder(1, 1)
     (frame,) = enc.statustext(mavlink2.MAV_SEVERITY_CRITICAL, "Offboard signal lost")
-    short = codec.decode_statustext(one(frame))
-    assert short == codec.StatusText(2, "Offboard signal lost", 0, 0)
+    short = decode_statustext(one(frame))
+    assert short == StatusText(2, "Offboard signal lost", 0, 0)
     text = "".join(chr(ord("a") + i % 26) for i in range(120))
     frames = enc.statustext(4, text, chunk_id=9)
     assert len(frames) == 3
     assembler = StatusTextAssembler()
     out = []
     for frame in frames:
-        part = codec.decode_statustext(one(frame))
-        assert isinstance(part, codec.StatusText) and part.id == 9
+        part = decode_statustext(one(frame))
+        assert isinstance(part, StatusText) and part.id == 9
         whole = assembler.push(part)
         if whole is not None:
             out.append(whole)

@@ -20,16 +20,11 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from spiral_avoid.mavlink.autopilot import OffboardAutopilot, ParameterTable, SetOutcome, constant_parameter
-from spiral_avoid.mavlink.codec import (
-    MAV_PARAM_TYPE_INT32,
-    MAV_PARAM_TYPE_REAL32,
-    CommandLong,
-    DatagramDecoder,
-    MavlinkEncoder,
-    decode_datagram,
-    param_from_wire,
-    param_to_wire,
-)
+from spiral_avoid.mavlink.constants import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32
+from spiral_avoid.mavlink.datagram import DatagramDecoder, decode_datagram
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
+from spiral_avoid.mavlink.param_wire import param_from_wire, param_to_wire
+from spiral_avoid.mavlink.records import CommandLong
 from spiral_avoid.mavlink.signing import SigningConfig
 from spiral_avoid.mavlink.sitl import (
     DEFAULT_HOME,

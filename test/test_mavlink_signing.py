@@ -18,7 +18,9 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from spiral_avoid.core.errors import ParameterError
-from spiral_avoid.mavlink.codec import DatagramDecoder, MavlinkEncoder, decode_set_attitude_target
+from spiral_avoid.mavlink.datagram import DatagramDecoder
+from spiral_avoid.mavlink.decoders import decode_set_attitude_target
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
 from spiral_avoid.mavlink.signing import (
     STALE_LIMIT_TICKS,
     TICKS_PER_S,
@@ -318,7 +320,8 @@ def test_lease_is_written_before_it_is_exceeded(key_file: Path, tmp_path: Path) 
 CHILD = textwrap.dedent(
     """
     import os, socket, sys, time
-    from spiral_avoid.mavlink.codec import DatagramDecoder, MavlinkEncoder
+    from spiral_avoid.mavlink.datagram import DatagramDecoder
+    from spiral_avoid.mavlink.encoder import MavlinkEncoder
     from spiral_avoid.mavlink.signing import SigningConfig
     key, rx_file, tx_file, parent_port, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
     dec = DatagramDecoder(signing=SigningConfig.from_files(key, link_id=2, timestamp_file=rx_file,

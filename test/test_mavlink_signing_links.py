@@ -29,7 +29,8 @@ from rclpy.parameter import Parameter
 from spiral_avoid import launch
 from spiral_avoid.mavlink.autopilot import OffboardAutopilot
 from spiral_avoid.mavlink.client import HandshakeState, OffboardClient, Reject, SendResult, run_offboard_handshake
-from spiral_avoid.mavlink.codec import DatagramDecoder, MavlinkEncoder
+from spiral_avoid.mavlink.datagram import DatagramDecoder
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
 from spiral_avoid.mavlink.signing import SigningConfig, SigningState, signature_fields
 from spiral_avoid.mavlink.sitl import SitlMavlinkServer
 from spiral_avoid.mavlink.testing import StubVehicle, run_until

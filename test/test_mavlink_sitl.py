@@ -12,7 +12,6 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from spiral_avoid.mavlink import codec
 from spiral_avoid.mavlink.autopilot import (
     DISARM_REFUSED_TEXT,
     MC_YAWRATE_MAX_RADPS,
@@ -22,7 +21,12 @@ from spiral_avoid.mavlink.autopilot import (
     AutopilotEvent,
     OffboardAutopilot,
 )
-from spiral_avoid.mavlink.codec import CommandLong, DatagramDecoder, MavlinkEncoder
+from spiral_avoid.mavlink.constants import SETPOINT_TYPE_MASK
+from spiral_avoid.mavlink.datagram import DatagramDecoder
+from spiral_avoid.mavlink.decoders import decode_command_ack
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
+from spiral_avoid.mavlink.px4_modes import PX4_MODES
+from spiral_avoid.mavlink.records import CommandAck, CommandLong
 from spiral_avoid.mavlink.sitl import ReportLimiter, SitlMavlinkServer, format_senders, parse_senders
 from spiral_avoid.mavlink.testing import FUZZ_KINDS, MavlinkFuzzer, StubVehicle, run_until
 
@@ -31,7 +35,7 @@ TEMP_REJECTED = mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
 
 
 def set_mode_cmd(mode: str, target_system: int = 1) -> CommandLong:
-    px4 = codec.PX4_MODES[mode]
+    px4 = PX4_MODES[mode]
     return CommandLong(
         mavlink2.MAV_CMD_DO_SET_MODE, 0, (1.0, float(px4.main_mode), float(px4.sub_mode), 0, 0, 0, 0), target_system, 1
     )
@@ -216,9 +220,9 @@ def test_commands_for_other_systems_are_not_answered_and_unknown_ones_are_unsupp
 
 def test_set_mode_message_is_acked_as_do_set_mode() -> None:
     ap = OffboardAutopilot()
-    ack = ap.on_set_mode(0.0, 1, codec.PX4_MODES["OFFBOARD"].custom_mode, target_system=1, source=(7, 8))
+    ack = ap.on_set_mode(0.0, 1, PX4_MODES["OFFBOARD"].custom_mode, target_system=1, source=(7, 8))
     assert ack is not None and (ack.command, ack.result, ack.target_system) == (176, TEMP_REJECTED, 7)
-    assert result(ap.on_set_mode(0.0, 1, codec.PX4_MODES["HOLD"].custom_mode)) == ACCEPTED
+    assert result(ap.on_set_mode(0.0, 1, PX4_MODES["HOLD"].custom_mode)) == ACCEPTED
     assert mode_of(ap) == "HOLD"
     base_mode, custom_mode, status = ap.heartbeat_fields()
     assert custom_mode == (4 << 16) | (3 << 24) and not base_mode & 128 and status == mavlink2.MAV_STATE_STANDBY
@@ -414,8 +418,8 @@ def test_server_streams_to_the_offboard_remote_and_replies_to_whoever_sent(udp_p
             tick=tick_peer,
             socks=[udp_peer, *server.sockets],
         )
-        ack = next(codec.decode_command_ack(m) for m in replies if m.get_type() == "COMMAND_ACK")
-        assert ack == codec.CommandAck(176, ACCEPTED, 0, 0, 1, 191)
+        ack = next(decode_command_ack(m) for m in replies if m.get_type() == "COMMAND_ACK")
+        assert ack == CommandAck(176, ACCEPTED, 0, 0, 1, 191)
         assert server.autopilot.mode == "HOLD"
         assert server.offboard_peer == udp_peer.getsockname()
     finally:
@@ -438,7 +442,7 @@ def test_server_survives_garbage_and_rejects_bad_setpoints(udp_peer: socket.sock
         corrupt[15] ^= 0xFF
         udp_peer.sendto(bytes(corrupt), dest)  # bad CRC
         mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
-        nan_sp = mav.set_attitude_target_encode(0, 1, 1, codec.SETPOINT_TYPE_MASK, [1, 0, 0, 0], 0, 0, 0.1, math.nan)
+        nan_sp = mav.set_attitude_target_encode(0, 1, 1, SETPOINT_TYPE_MASK, [1, 0, 0, 0], 0, 0, 0.1, math.nan)
         udp_peer.sendto(bytes(nan_sp.pack(mav)), dest)
         udp_peer.sendto(enc.set_attitude_target(6.5, 0.1, 0, target_system=2), dest)  # another vehicle's
         udp_peer.sendto(enc.set_attitude_target(6.25, -0.05, 0), dest)  # finally a good one

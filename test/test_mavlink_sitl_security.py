@@ -26,16 +26,13 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from spiral_avoid.mavlink.autopilot import DISARM_REFUSED_TEXT, MC_YAWRATE_MAX_RADPS, OffboardAutopilot
-from spiral_avoid.mavlink.codec import (
-    SETPOINT_TYPE_MASK,
-    DatagramDecoder,
-    MavlinkEncoder,
-    StatusText,
-    StatusTextAssembler,
-    decode_command_ack,
-    decode_statustext,
-)
+from spiral_avoid.mavlink.constants import SETPOINT_TYPE_MASK
+from spiral_avoid.mavlink.datagram import DatagramDecoder
+from spiral_avoid.mavlink.decoders import decode_command_ack, decode_statustext
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
+from spiral_avoid.mavlink.records import StatusText
 from spiral_avoid.mavlink.sitl import SitlMavlinkServer
+from spiral_avoid.mavlink.statustext import StatusTextAssembler
 from spiral_avoid.mavlink.testing import MavlinkFuzzer, StubVehicle
 
 HOVER_N = 6.47

@@ -9,8 +9,9 @@ from collections.abc import Callable, Iterator
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from spiral_avoid.mavlink import codec
 from spiral_avoid.mavlink.client import HandshakeState, LinkState, OffboardClient, SendResult, run_offboard_handshake
+from spiral_avoid.mavlink.constants import LEGACY_TYPE_MASK, SETPOINT_TYPE_MASK
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
 from spiral_avoid.mavlink.sitl import SitlMavlinkServer
 from spiral_avoid.mavlink.testing import StubVehicle, run_until
 
@@ -86,7 +87,7 @@ def test_the_old_yaw_rate_only_mask_is_ignored_as_px4_ignores_it(rig: Rig) -> No
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
 
     def legacy(now: float) -> None:
-        msg = mav.set_attitude_target_encode(0, 1, 1, codec.LEGACY_TYPE_MASK, [1, 0, 0, 0], 0, 0, 0.05, 0.5)
+        msg = mav.set_attitude_target_encode(0, 1, 1, LEGACY_TYPE_MASK, [1, 0, 0, 0], 0, 0, 0.05, 0.5)
         rig.client.socket.sendto(bytes(msg.pack(mav)), ("127.0.0.1", rig.server.offboard_port))
 
     start = time.monotonic()
@@ -107,13 +108,13 @@ def test_the_old_yaw_rate_only_mask_is_ignored_as_px4_ignores_it(rig: Rig) -> No
     ("type_mask", "fragment"),
     [
         (128, "body-rate"),
-        (codec.SETPOINT_TYPE_MASK | 4, "yaw rate ignored"),
-        (codec.SETPOINT_TYPE_MASK | 64, "throttle"),
+        (SETPOINT_TYPE_MASK | 4, "yaw rate ignored"),
+        (SETPOINT_TYPE_MASK | 64, "throttle"),
     ],
 )
 def test_setpoints_px4_takes_but_the_sim_cannot_fly_are_refused_aloud(rig: Rig, type_mask: int, fragment: str) -> None:
     rig.connect()
-    frame = codec.MavlinkEncoder(1, 191).set_attitude_target(HOVER_N, 0.0, 0, type_mask=type_mask)
+    frame = MavlinkEncoder(1, 191).set_attitude_target(HOVER_N, 0.0, 0, type_mask=type_mask)
     rig.client.socket.sendto(frame, ("127.0.0.1", rig.server.offboard_port))
     assert rig.pump(lambda: any("rejected" in r.status.text.lower() for r in rig.client.statustexts), 2.0)
     assert rig.server.stats.setpoints_rejected == 1 and fragment in (rig.server.stats.last_reject_reason or "")

@@ -15,7 +15,8 @@ from test_pipeline_overtaking import DEAD_AHEAD
 
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.avoidance_decision import AvoidanceDecisionNode
-from spiral_avoid.nodes.conversions import features_msg_from_estimate, time_msg
+from spiral_avoid.nodes.messages import features_msg_from_estimate
+from spiral_avoid.nodes.stamps import time_msg
 
 NAME = "avoidance_decision"
 SIGMA_OFFSET = math.radians(35.0)

@@ -14,9 +14,10 @@ from node_harness import Harness, counter, node_status, sim_time_overrides, stam
 from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
 
+from spiral_avoid.core.geometry import euler_from_quaternion, quaternion_from_euler
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.conversions import euler_from_quaternion, quaternion_from_euler, time_msg
 from spiral_avoid.nodes.feature_ingest import FeatureIngestNode
+from spiral_avoid.nodes.stamps import time_msg
 
 NAME = "feature_ingest"
 Rig = tuple[Harness, FeatureIngestNode, list[JointState], list[DiagnosticArray]]
@@ -88,7 +89,7 @@ def send_frame(
     """Advance sim time to ``t``, publish the attitude and (once the node has it) the bearing."""
     h.set_time(t, wait_for=[node])
     h.publish_attitude(t, roll, pitch, yaw)
-    assert h.spin_until(lambda: node.attitudes.latest is not None and node.attitudes.latest.t == pytest.approx(t))
+    assert h.spin_until(lambda: node.attitudes.latest() is not None and node.attitudes.latest().t == pytest.approx(t))
     h.publish_bearing(t, bearing)
 
 
@@ -154,7 +155,7 @@ def test_nan_bearing_and_missing_attitude_are_rejected_then_node_recovers(rig: R
     assert h.spin_until(lambda: counter(diags, NAME, "rejected_no_attitude") == 1)
     # 2. a NaN bearing (with a valid attitude present)
     h.publish_attitude(10.0)
-    assert h.spin_until(lambda: node.attitudes.latest is not None)
+    assert h.spin_until(lambda: node.attitudes.latest() is not None)
     h.publish_bearing(10.0, [math.nan, 0.0, 1.0])
     assert h.spin_until(lambda: counter(diags, NAME, "rejected_nonfinite_bearing") == 1)
     # 3. an attitude too old for the bearing (0.5 s > attitude_max_age_s)
@@ -232,8 +233,8 @@ def test_sizes_are_paired_with_their_bearing_by_stamp_and_filtered(rig: Rig) -> 
         t = 3.0 + 0.1 * i
         h.set_time(t, wait_for=[node])
         h.publish_attitude(t)
-        assert h.spin_until(lambda t=t: node.attitudes.latest is not None
-                            and node.attitudes.latest.t == pytest.approx(t))
+        assert h.spin_until(lambda t=t: node.attitudes.latest() is not None
+                            and node.attitudes.latest().t == pytest.approx(t))
         if i == 3:  # bad sizes first: rejected alone, the frame goes on with its good size
             for bad in (math.nan, -0.1, 4.0):
                 pub.publish(size_msg(t, bad))
@@ -266,7 +267,7 @@ def test_sizes_are_paired_with_their_bearing_by_stamp_and_filtered(rig: Rig) -> 
     e_true = closing / (r0 - closing * (t_end - 3.0))  # d ln(theta)/dt = -r_dot / r (small theta)
     assert last.velocity[2] == pytest.approx(e_true, rel=0.1)
     assert last.effort[5] == 1.0 and 0.0 < last.effort[7] < e_true / 2  # size filter ready, rate std
-    from spiral_avoid.nodes.conversions import parse_features, parse_features_size
+    from spiral_avoid.nodes.messages import parse_features, parse_features_size
 
     size = parse_features_size(last)
     assert size is not None and size.ready and size.expansion_rate_per_s == last.velocity[2]
@@ -279,7 +280,7 @@ def test_a_camera_without_sizes_keeps_the_two_entry_features(rig: Rig) -> None:
         send_frame(h, node, 40.0 + 0.1 * i, [1.0, 0.2, 0.1], 0.0, 0.0, 0.0)
         assert h.spin_until(lambda k=i + 1: len(feats) >= k)
     assert all(list(m.name) == ["sigma", "gamma"] and len(m.effort) == 5 for m in feats)
-    from spiral_avoid.nodes.conversions import parse_features_size
+    from spiral_avoid.nodes.messages import parse_features_size
 
     assert parse_features_size(feats[-1]) is None
 
@@ -291,7 +292,7 @@ def test_a_bearing_waits_for_its_own_instants_attitude(rig: Rig) -> None:
     sigma0, gamma0 = 1.1, -0.4
     h.set_time(30.0, wait_for=[node])
     h.publish_attitude(29.975, 0.3, -0.2, 0.5)  # the previous instant: a very different attitude
-    assert h.spin_until(lambda: node.attitudes.latest is not None)
+    assert h.spin_until(lambda: node.attitudes.latest() is not None)
     roll, pitch, yaw = 0.05, 0.1, 0.5
     h.publish_bearing(30.0, camera_bearing(sigma0, gamma0, roll, pitch, yaw))
     h.spin_for(0.01)

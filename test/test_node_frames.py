@@ -21,17 +21,13 @@ from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.core import frames
 from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.geometry import euler_from_quaternion, quaternion_from_euler
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.conversions import (
-    euler_from_quaternion,
-    parse_attitude,
-    parse_velocity_ned,
-    quaternion_from_euler,
-    time_msg,
-    to_native,
-)
 from spiral_avoid.nodes.feature_ingest import FeatureIngestNode
+from spiral_avoid.nodes.messages import parse_attitude, parse_velocity_ned
+from spiral_avoid.nodes.native_frames import to_native
 from spiral_avoid.nodes.resolution_supervisor import ResolutionSupervisorNode
+from spiral_avoid.nodes.stamps import time_msg
 
 DT = 0.025
 D = math.radians

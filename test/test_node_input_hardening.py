@@ -1,5 +1,5 @@
 """Input hardening of the avoidance nodes: the contract's ``frame_id`` on every input, and per-input rate
-limits that keep a flood from starving the 40 Hz loop (:class:`spiral_avoid.nodes.conversions.InputGate`)."""
+limits that keep a flood from starving the 40 Hz loop (:class:`spiral_avoid.nodes.input_gate.InputGate`)."""
 
 from __future__ import annotations
 
@@ -19,10 +19,12 @@ from geometry_msgs.msg import TwistStamped, Vector3Stamped
 from node_harness import ROOT, Harness, counter, node_status, sim_time_overrides, stamp_s
 from sensor_msgs.msg import Imu, JointState
 
+from spiral_avoid.core.geometry import quaternion_from_euler
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.avoidance_decision import AvoidanceDecisionNode
-from spiral_avoid.nodes.conversions import TokenBucket, quaternion_from_euler, time_msg
 from spiral_avoid.nodes.feature_ingest import FeatureIngestNode
+from spiral_avoid.nodes.input_gate import TokenBucket
+from spiral_avoid.nodes.stamps import time_msg
 from spiral_avoid.nodes.vpc_controller import VPCControllerNode
 
 SIGMA_REF, GAMMA_REF = math.pi / 2 - math.radians(35.0), 2.0
@@ -105,9 +107,9 @@ def test_feature_ingest_rejects_bearings_and_attitude_in_the_wrong_frame(harness
     h.set_time(10.0, wait_for=[node])
     att_pub.publish(imu(10.0, frame="odom_ned"))  # an attitude in the world frame: not the contract's
     assert h.spin_until(lambda: node.health.counters.get("rejected_attitude_frame") == 1)
-    assert node.attitudes.latest is None  # never stored
+    assert node.attitudes.latest() is None  # never stored
     att_pub.publish(imu(10.0))
-    assert h.spin_until(lambda: node.attitudes.latest is not None)
+    assert h.spin_until(lambda: node.attitudes.latest() is not None)
     bearing_pub.publish(bearing(10.0, frame="base_link_frd"))  # a body-frame vector on the camera topic
     assert h.spin_until(lambda: node.health.counters.get("rejected_bearing_frame") == 1)
     h.spin_for(0.1)

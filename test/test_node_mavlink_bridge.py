@@ -24,17 +24,17 @@ from test_mavlink_client_security import Forger, autopilot_heartbeat, forged_tel
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.velocity_hold import VelocityHold, VelocityHoldConfig
 from spiral_avoid.mavlink.autopilot import OffboardAutopilot
-from spiral_avoid.mavlink.codec import (
+from spiral_avoid.mavlink.constants import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     MAV_COMP_ID_ONBOARD_COMPUTER,
-    CommandLong,
-    MavlinkEncoder,
 )
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
+from spiral_avoid.mavlink.records import CommandLong
 from spiral_avoid.mavlink.sitl import SitlMavlinkServer
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.conversions import joint_state
 from spiral_avoid.nodes.mavlink_bridge import MavlinkBridgeNode
+from spiral_avoid.nodes.messages import joint_state
 
 T_S = 0.025
 MAX_AGE = 3 * T_S

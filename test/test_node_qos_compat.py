@@ -42,8 +42,8 @@ def test_feature_ingest_takes_bearings_and_attitude_from_a_standard_publisher(pr
             t = 10.0 + 0.1 * i
             h.set_time(t, wait_for=[node])
             h.publish_attitude(t)
-            assert h.spin_until(lambda t=t: node.attitudes.latest is not None
-                                and node.attitudes.latest.t == pytest.approx(t))
+            assert h.spin_until(lambda t=t: node.attitudes.latest() is not None
+                                and node.attitudes.latest().t == pytest.approx(t))
             h.publish_bearing(t, [math.sqrt(0.5), 0.0, math.sqrt(0.5)])
             assert h.spin_until(lambda n=i + 1: len(feats) >= n), f"{profile}: frame {i} not fused"
             assert stamp_s(feats[-1].header.stamp) == pytest.approx(t, abs=1e-9)

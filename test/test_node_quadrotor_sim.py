@@ -24,15 +24,15 @@ from spiral_avoid.core.params import load_params
 from spiral_avoid.core.pipeline import AvoidancePipeline
 from spiral_avoid.mavlink.autopilot import OFFBOARD_LOST_TEXT, OFFBOARD_REJECTED_TEXT
 from spiral_avoid.mavlink.client import OffboardClient
-from spiral_avoid.mavlink.codec import (
+from spiral_avoid.mavlink.constants import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_TEMPORARILY_REJECTED,
     MAV_TYPE_QUADROTOR,
-    DatagramDecoder,
-    MavlinkEncoder,
 )
+from spiral_avoid.mavlink.datagram import DatagramDecoder
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError
 from spiral_avoid.nodes.quadrotor_sim import QuadrotorSimNode
@@ -411,7 +411,7 @@ def test_holds_sim_time_at_zero_until_the_named_nodes_report(harness: Harness) -
     assert all(stamp_s(c.clock) == 0.0 for c in clocks) and sim.phase.value == "waiting_for_nodes"
     from rclpy.node import Node
 
-    from spiral_avoid.nodes.conversions import NodeHealth as Health
+    from spiral_avoid.nodes.health import NodeHealth as Health
 
     peer = h.add(Node("test_probe_peer", context=h.context))
     Health(peer, {}, period_s=0.05)

@@ -15,7 +15,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.conversions import joint_state, vpc_output_names
+from spiral_avoid.nodes.messages import joint_state, vpc_output_names
 from spiral_avoid.nodes.resolution_supervisor import ResolutionSupervisorNode
 
 T_S = 0.025

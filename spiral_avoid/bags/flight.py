@@ -85,7 +85,7 @@ class RecordingPipeline:
     def __init__(self, inner: AvoidancePipeline, plant: PlantLike, writer: BagWriter, *,
                  intruder_p0: NDArray[np.float64], intruder_v: NDArray[np.float64],
                  encounter: Encounter | None) -> None:
-        from spiral_avoid.nodes.conversions import quaternion_from_euler
+        from spiral_avoid.core.geometry import quaternion_from_euler
 
         self.inner = inner
         self.plant = plant
@@ -136,7 +136,7 @@ class RecordingPipeline:
     def on_frame(self, t: float, bearing_cam: Any, roll: float, pitch: float, *,
                  overtaking: bool | None = False, angular_size_rad: float | None = None,
                  own_velocity_ned: Any = None) -> FeatureEstimate | None:
-        from spiral_avoid.nodes.conversions import angular_size_msg, features_msg_from_estimate
+        from spiral_avoid.nodes.messages import angular_size_msg, features_msg_from_estimate
 
         self._emit_state(t)
         if angular_size_rad is not None and math.isfinite(angular_size_rad):  # before its bearing, as the sim
@@ -155,7 +155,7 @@ class RecordingPipeline:
 
     def control_step(self, k: int, t: float, z_dot: float, psi: float, omega: float) -> ControlRecord:
         from spiral_avoid.nodes.avoidance_decision import decision_status
-        from spiral_avoid.nodes.conversions import joint_state
+        from spiral_avoid.nodes.messages import joint_state
 
         self._emit_state(t)
         ns = _ns(t)

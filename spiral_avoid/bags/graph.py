@@ -127,7 +127,7 @@ def _decision_dict(msg: Any) -> dict[str, Any]:
     return out
 
 
-def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, start_nodes: bool = False,
+def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, start_nodes: bool = False,  # noqa: C901, PLR0915 (over the size limits: to be split)
                  settle_s: float = 2.0, discovery_timeout_s: float = 30.0, overtaking: bool | None = None,
                  params_files: Sequence[str] = ()) -> GraphResult:
     """Replay ``inputs`` through the running graph (see the module docstring); ``overtaking`` True or False
@@ -142,7 +142,7 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
     from std_msgs.msg import Float64, String
 
     from spiral_avoid.bags.schemas import msg_class
-    from spiral_avoid.nodes.conversions import time_msg
+    from spiral_avoid.nodes.stamps import time_msg
 
     if not rate > 0.0 or not math.isfinite(rate):
         raise ReplayInputError(f"--rate must be a positive number, got {rate}")

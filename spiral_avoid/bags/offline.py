@@ -24,29 +24,23 @@ replays to the same numbers. No wall clock is involved: the result depends on th
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any
-
-import numpy as np
+from typing import Any, TypeVar
 
 from spiral_avoid.bags.reader import Bag, BagMessage, decode
 from spiral_avoid.bags.schemas import SchemaError, normalize_type, schema_mismatch, serialize
 from spiral_avoid.core.decision import Decision
 from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.history import StampedHistory
 from spiral_avoid.core.image_cue import ImageCue
 from spiral_avoid.core.pipeline import AvoidancePipeline, ControlRecord
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.size_rate import SizeEstimate
 from spiral_avoid.core.supervisor import Mode
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.conversions import (
-    Attitude,
-    parse_angular_size,
-    parse_attitude,
-    parse_velocity_ned,
-    to_native,
-)
+from spiral_avoid.nodes.messages import Attitude, parse_angular_size, parse_attitude, parse_velocity_ned
+from spiral_avoid.nodes.native_frames import to_native
 
 REQUIRED = (topics.CAMERA_BEARING, topics.ATTITUDE, topics.VELOCITY)
 OPTIONAL = (topics.CAMERA_ANGULAR_SIZE,)
@@ -58,6 +52,7 @@ USED = frozenset(t.root_name for t in (
 """Topics a replay reads: the inputs, the recorded outputs it compares with, ground truth; others are ignored."""
 SNAP_S = 1e-6
 ATTITUDE_MAX_AGE_S = 0.2
+_T = TypeVar("_T")
 
 
 class ReplayInputError(Exception):
@@ -187,7 +182,7 @@ def legacy_frames(bag: Bag, source: Mapping[str, str]) -> str | None:
 def native_message(topic: topics.Topic, bag_topic: str, msg: Any, m: BagMessage, *, legacy: bool,
                    seen: dict[str, int] | None = None) -> BagMessage:
     """Check the frame of ``msg`` (decoded from ``m`` on ``bag_topic``, as ``topic``) and bring ``msg`` into the
-    native frame in place, as the nodes' gates do (:func:`~spiral_avoid.nodes.conversions.to_native`).
+    native frame in place, as the nodes' gates do (:func:`~spiral_avoid.nodes.native_frames.to_native`).
 
     Returns ``m`` itself when ``msg`` was already native, else a copy holding the converted message's
     bytes (what graph replay publishes and the replay bag stores). Raises :class:`ReplayInputError`
@@ -208,7 +203,7 @@ def native_message(topic: topics.Topic, bag_topic: str, msg: Any, m: BagMessage,
     return m if kind == "native" else replace(m, data=serialize(msg))
 
 
-def load_inputs(bag: Bag, mapping: Mapping[str, str] | None = None) -> Inputs:
+def load_inputs(bag: Bag, mapping: Mapping[str, str] | None = None) -> Inputs:  # noqa: C901 (over the size limits: to be split)
     """Decode the replay inputs of ``bag``; raises :class:`ReplayInputError` naming what is missing or wrong."""
     source, problems, _ = resolve_topics(bag, mapping or {})
     missing = [t for t in REQUIRED if t.root_name not in source or bag.topics[source[t.root_name]].count == 0]
@@ -353,19 +348,12 @@ class ReplayResult:
         return {r.k: (r.thrust_n, r.yaw_rate_cmd_radps) for r in self.records}
 
 
-def _nearest_attitude(atts: list[tuple[int, Attitude, BagMessage]], stamps: np.ndarray, t_ns: int,
-                      max_age_s: float) -> Attitude | None:
-    """The attitude sample nearest ``t_ns`` (stamps sorted), or None if none is within ``max_age_s``."""
-    i = int(np.searchsorted(stamps, t_ns))
-    best: tuple[int, Attitude] | None = None
-    for j in (i - 1, i):
-        if 0 <= j < len(atts):
-            gap = abs(int(atts[j][0]) - t_ns)
-            if best is None or gap < best[0]:
-                best = (gap, atts[j][1])
-    if best is None or best[0] * 1e-9 > max_age_s:
-        return None
-    return best[1]
+def _history(samples: Iterable[tuple[int, _T]]) -> StampedHistory[_T]:
+    """Every sample of one input, keyed by its stamp (ns): offline, the whole recording is at hand."""
+    history: StampedHistory[_T] = StampedHistory(depth=None)
+    for ns, value in samples:
+        history.add(ns, value)
+    return history
 
 
 def _with_override(params: Mapping[str, Mapping[str, Any]], overtaking: bool | None) -> Mapping[str, Mapping[str, Any]]:
@@ -388,9 +376,9 @@ def replay_offline(inputs: Inputs, params: Mapping[str, Mapping[str, Any]], *, o
     dt_ns = round(dt * 1e9)
     k0 = -(-inputs.first_ns // dt_ns)
     k_end = inputs.last_ns // dt_ns
-    att_stamps = np.array([a[0] for a in inputs.attitudes], dtype=np.int64)
-    vel_stamps = np.array([v[0] for v in inputs.velocities], dtype=np.int64)
-    own_vel_stamps = np.array([v[0] for v in inputs.own_velocities], dtype=np.int64)
+    atts = _history((ns, a) for ns, a, _ in inputs.attitudes)
+    vels = _history((ns, z_dot) for ns, z_dot, _ in inputs.velocities)
+    own_vels = _history(inputs.own_velocities)
     sizes = {ns: theta for ns, theta, _ in inputs.sizes}
     records: list[ControlRecord] = []
     frames: list[FrameOut] = []
@@ -404,25 +392,21 @@ def replay_offline(inputs: Inputs, params: Mapping[str, Mapping[str, Any]], *, o
             fi += 1
             kf = round(f_ns / dt_ns)
             tf = kf * dt if abs(f_ns - kf * dt_ns) <= SNAP_S * 1e9 else f_ns * 1e-9
-            att = _nearest_attitude(inputs.attitudes, att_stamps, f_ns, ATTITUDE_MAX_AGE_S)
-            if att is None:
+            nearest = atts.nearest_entry(f_ns)
+            if nearest is None or abs(nearest[0] - f_ns) * 1e-9 > ATTITUDE_MAX_AGE_S:
                 pipe.counters.frames_rejected += 1
                 if len(pipe.counters.rejections) < 100:
                     pipe.counters.rejections.append(f"t={tf:.3f}: no attitude within {ATTITUDE_MAX_AGE_S} s")
                 frames.append(FrameOut(tf, None))
                 continue
-            iw = int(np.searchsorted(own_vel_stamps, f_ns, side="right")) - 1
+            att = nearest[1]
             est = pipe.on_frame(tf, vec, att.roll, att.pitch, overtaking=None, angular_size_rad=sizes.get(f_ns),
-                                own_velocity_ned=inputs.own_velocities[iw][1] if iw >= 0 else None)
+                                own_velocity_ned=own_vels.at(f_ns, snap_s=0, or_earliest=False))
             frames.append(FrameOut(tf, est, pipe.size_estimate(tf) if inputs.sizes else None))
-        ia = int(np.searchsorted(att_stamps, t_ns, side="right")) - 1
-        iv = int(np.searchsorted(vel_stamps, t_ns, side="right")) - 1
-        psi = omega = z_dot = math.nan
-        if ia >= 0:
-            a = inputs.attitudes[ia][1]
-            psi, omega = a.yaw, a.yaw_rate
-        if iv >= 0:
-            z_dot = inputs.velocities[iv][1]
+        a = atts.at(t_ns, snap_s=0, or_earliest=False)
+        v = vels.at(t_ns, snap_s=0, or_earliest=False)
+        psi, omega = (a.yaw, a.yaw_rate) if a is not None else (math.nan, math.nan)
+        z_dot = v if v is not None else math.nan
         records.append(pipe.control_step(k, t, z_dot, psi, omega if math.isfinite(omega) else 0.0))
     return ReplayResult(
         dt=dt,

@@ -245,7 +245,7 @@ def _decompress_file(path: Path, data: bytes, scan: _Scan) -> bytes:
     return body
 
 
-def _scan_mcap(path: Path, scan: _Scan) -> None:
+def _scan_mcap(path: Path, scan: _Scan) -> None:  # noqa: C901, PLR0915 (over the size limits: to be split)
     try:
         data = path.read_bytes()
     except PermissionError as exc:

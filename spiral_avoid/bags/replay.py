@@ -31,7 +31,7 @@ frame and the accepted frames).
 Frames: every input message's ``header.frame_id`` is checked. Native frames (``base_link_frd``,
 ``odom_ned``, ``camera_frd``) are used as they are; ROS-convention ones (attitude in ``base_link``,
 FLU w.r.t. ENU; velocity in ``odom``/``map``, ENU; bearing and size in ``*_optical(_frame)``) are
-converted by the same functions the nodes' gates use (``spiral_avoid.nodes.conversions.to_native``),
+converted by the same functions the nodes' gates use (``spiral_avoid.nodes.native_frames.to_native``),
 and the replay bag and graph replay carry the converted messages. Bags this package recorded before
 the REP-103/105 names (``base_link`` meaning FRD, ``ned``, ``camera``) are recognised by their world
 frame ``ned`` and read with those names mapped onto the native frames (a note in ``problems``). The
@@ -300,7 +300,7 @@ def offline_outputs(res: ReplayResult) -> list[tuple[int, str, Any]]:
     from std_msgs.msg import Float64, String
 
     from spiral_avoid.nodes.avoidance_decision import decision_status
-    from spiral_avoid.nodes.conversions import features_msg_from_estimate, joint_state
+    from spiral_avoid.nodes.messages import features_msg_from_estimate, joint_state
 
     out: list[tuple[int, str, Any]] = []
     for f in res.frames:

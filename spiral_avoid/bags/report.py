@@ -95,7 +95,7 @@ def _decoded(bag: Bag, topic: str) -> list[tuple[Any, int]]:
     return out
 
 
-def recorded_outputs(bag: Bag, dt: float, source: Mapping[str, str] | None = None) -> Outputs:
+def recorded_outputs(bag: Bag, dt: float, source: Mapping[str, str] | None = None) -> Outputs:  # noqa: C901 (over the size limits: to be split)
     """The avoidance outputs recorded in ``bag`` (topics looked up through ``source``: contract -> bag name)."""
     src = dict(source or {})
 

@@ -58,7 +58,9 @@ import numpy as np
 from spiral_avoid.bench.graph import MavlinkTap, finite_or_none
 from spiral_avoid.core.params import load_params
 from spiral_avoid.launch import GraphConfig, free_udp_port, run_graph
-from spiral_avoid.mavlink.codec import DatagramDecoder, MavlinkEncoder, decode_heartbeat
+from spiral_avoid.mavlink.datagram import DatagramDecoder
+from spiral_avoid.mavlink.decoders import decode_heartbeat
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
 from spiral_avoid.mavlink.testing import MavlinkFuzzer
 from spiral_avoid.sim.encounters import EncounterConfig, generate_encounter
 

@@ -9,7 +9,7 @@ x right, y down).
 
 Every map here is a proper rotation (determinant +1), so it applies unchanged to vectors and to
 angular rates (pseudo-vectors), and it is its own inverse except :func:`optical_to_frd`.
-Quaternions are ``(x, y, z, w)``, as :mod:`spiral_avoid.nodes.conversions` and ROS messages order
+Quaternions are ``(x, y, z, w)``, as :mod:`spiral_avoid.nodes.messages` and ROS messages order
 them; an orientation quaternion maps body vectors into the world frame. Non-finite inputs pass
 through unchanged in kind (NaN in, NaN out): the parsers that follow reject them.
 """

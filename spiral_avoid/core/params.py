@@ -305,7 +305,7 @@ def _check_range(bad: Any, v: float, spec: ParamSpec) -> None:
         raise bad(f"must be <= {spec.hi:g} {spec.unit}".rstrip())
 
 
-def load_params(
+def load_params(  # noqa: C901 (over the size limits: to be split)
     paths: Iterable[Path | str] | None = None,
     *,
     schema: Mapping[str, Mapping[str, ParamSpec]] | None = None,

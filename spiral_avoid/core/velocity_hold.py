@@ -5,7 +5,7 @@ from a loop that keeps the horizontal velocity (section V.A, an LQRI in the pape
 in-process simulator that loop runs inside the plant (:mod:`spiral_avoid.sim.plant`, at the
 substep rate, on the true velocity). On a vehicle flown over MAVLink it has to run where the
 setpoint is made: a stock autopilot's attitude setpoint (``SET_ATTITUDE_TARGET`` with the attitude
-in use, see :mod:`spiral_avoid.mavlink.codec`) needs a roll and a pitch. This class is that loop,
+in use, see :mod:`spiral_avoid.mavlink.encoder`) needs a roll and a pitch. This class is that loop,
 sampled at the setpoint rate on the autopilot's telemetry, with the plant's law and gains:
 
 * errors in the heading frame (NED velocity rotated by the yaw): ``e_u = v - u``, ``e_w = -w``

@@ -585,7 +585,7 @@ class SphericalVPC:
 
     # -- run time ---------------------------------------------------------------------------------
 
-    def step(self, x: ArrayLike, s_ref: tuple[float, float] | Sequence[float] | ArrayLike) -> VPCResult:
+    def step(self, x: ArrayLike, s_ref: tuple[float, float] | Sequence[float] | ArrayLike) -> VPCResult:  # noqa: PLR0915 (over the size limits: to be split)
         """One control period: optimal ``u`` for state ``x`` and reference features ``s_ref``.
 
         ``x`` is [z_dot (m/s, down +), psi (rad), omega (rad/s), sigma (rad), gamma (rad)],

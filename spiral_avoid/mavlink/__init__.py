@@ -1,4 +1,4 @@
-"""MAVLink link of spiral_avoid: codec, PX4-like autopilot rules, SITL endpoint and offboard client.
+"""MAVLink link of spiral_avoid: encoder, decoders, records, PX4-like autopilot rules, SITL endpoint, offboard client.
 
 Pure Python (pymavlink, no rclpy). Port conventions follow PX4 SITL instance 0:
 
@@ -24,21 +24,12 @@ from spiral_avoid.mavlink.client import (
     SendResult,
     run_offboard_handshake,
 )
-from spiral_avoid.mavlink.codec import (
-    DEFAULT_THRUST_FULL_SCALE_N,
-    LEGACY_TYPE_MASK,
-    PX4_MODES,
-    SETPOINT_TYPE_MASK,
-    Collision,
-    DatagramDecoder,
-    DecodeError,
-    DecodeStats,
-    MavlinkEncoder,
-    decode_datagram,
-    decode_message,
-    decode_set_attitude_target,
-    setpoint_kind,
-)
+from spiral_avoid.mavlink.constants import DEFAULT_THRUST_FULL_SCALE_N, LEGACY_TYPE_MASK, SETPOINT_TYPE_MASK
+from spiral_avoid.mavlink.datagram import DatagramDecoder, DecodeStats, decode_datagram
+from spiral_avoid.mavlink.decoders import decode_message, decode_set_attitude_target
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
+from spiral_avoid.mavlink.px4_modes import PX4_MODES
+from spiral_avoid.mavlink.records import Collision, DecodeError, setpoint_kind
 from spiral_avoid.mavlink.sitl import SitlMavlinkServer, VehicleLike
 
 __all__ = [

@@ -45,7 +45,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Final, Literal
 
-from spiral_avoid.mavlink.codec import (
+from spiral_avoid.mavlink.constants import (
     ARM_FORCE_MAGIC,
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
@@ -66,12 +66,9 @@ from spiral_avoid.mavlink.codec import (
     MAV_STATE_STANDBY,
     MAV_TYPE_QUADROTOR,
     PARAM_ID_LEN,
-    PX4_MODES,
-    CommandAck,
-    CommandLong,
-    px4_mode_name,
-    split_px4_custom_mode,
 )
+from spiral_avoid.mavlink.px4_modes import PX4_MODES, px4_mode_name, split_px4_custom_mode
+from spiral_avoid.mavlink.records import CommandAck, CommandLong
 
 ModeName = Literal["POSCTL", "OFFBOARD", "HOLD"]
 

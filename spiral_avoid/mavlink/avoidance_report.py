@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Final
 
-from spiral_avoid.mavlink.codec import (
+from spiral_avoid.mavlink.constants import (
     MAV_COLLISION_ACTION_ASCEND_OR_DESCEND,
     MAV_COLLISION_ACTION_NONE,
     MAV_COLLISION_THREAT_LEVEL_HIGH,

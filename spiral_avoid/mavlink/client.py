@@ -30,7 +30,7 @@ Autopilot restart on a new port
 
 MAVLink 2 signing (``signing``, a :class:`~spiral_avoid.mavlink.signing.SigningConfig`)
     Every frame sent is signed, and only correctly signed frames with a fresh timestamp are decoded
-    at all (:class:`~spiral_avoid.mavlink.codec.DatagramDecoder` verifies each one itself); the rest
+    at all (:class:`~spiral_avoid.mavlink.datagram.DatagramDecoder` verifies each one itself); the rest
     are dropped before any of the rules above sees them and counted by kind in
     ``stats.decode`` (``unsigned_rejected``, ``bad_signature``, ``replayed``, ``too_old``; reason
     ``signature`` in :attr:`ClientUpdate.rejections`). So the peer (and a re-learned address) can
@@ -70,7 +70,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Final
 
-from spiral_avoid.mavlink.codec import (
+from spiral_avoid.mavlink.constants import (
     DEFAULT_THRUST_FULL_SCALE_N,
     MAV_AUTOPILOT_INVALID,
     MAV_CMD_COMPONENT_ARM_DISARM,
@@ -80,21 +80,14 @@ from spiral_avoid.mavlink.codec import (
     MAV_STATE_ACTIVE,
     MAV_TYPE_GCS,
     MAV_TYPE_ONBOARD_CONTROLLER,
-    PX4_MODES,
-    Attitude,
-    CommandAck,
-    DatagramDecoder,
-    DecodeError,
-    DecodeStats,
-    Heartbeat,
-    LocalPosition,
-    MavlinkEncoder,
-    StatusText,
-    StatusTextAssembler,
-    decode_heartbeat,
-    decode_message,
 )
+from spiral_avoid.mavlink.datagram import DatagramDecoder, DecodeStats
+from spiral_avoid.mavlink.decoders import decode_heartbeat, decode_message
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
+from spiral_avoid.mavlink.px4_modes import PX4_MODES
+from spiral_avoid.mavlink.records import Attitude, CommandAck, DecodeError, Heartbeat, LocalPosition, StatusText
 from spiral_avoid.mavlink.signing import SigningConfig, SigningState
+from spiral_avoid.mavlink.statustext import StatusTextAssembler
 
 Address = tuple[str, int]
 
@@ -166,7 +159,7 @@ class Reject:
     """Signed link only: frames without a valid, fresh MAVLink 2 signature (unsigned, badly signed, replayed,
     too old; by kind in :attr:`DecodeStats.unsigned_rejected` ... ``too_old``)."""
     INVALID: Final[str] = "invalid"
-    """A message of the peer that decoded to a :class:`~spiral_avoid.mavlink.codec.DecodeError` (e.g. NaN)."""
+    """A message of the peer that decoded to a :class:`~spiral_avoid.mavlink.records.DecodeError` (e.g. NaN)."""
     ACK_FOR_OTHER: Final[str] = "ack_for_other"
     """A COMMAND_ACK of the peer addressed to another system/component (a GCS's command)."""
 
@@ -196,7 +189,7 @@ class ClientStats:
     rx_datagrams: int = 0
     rx_messages: int = 0
     rejected_messages: int = 0
-    """Messages of the peer that decoded to a :class:`~spiral_avoid.mavlink.codec.DecodeError` (e.g. NaN telemetry)."""
+    """Messages of the peer that decoded to a :class:`~spiral_avoid.mavlink.records.DecodeError`."""
     foreign_messages: int = 0
     """Messages from another system id."""
     foreign_component: int = 0
@@ -616,7 +609,7 @@ class OffboardClient:
         ``stamp_s`` is when the controller computed the command and ``now`` the current time, on the
         same clock (default: the client's clock). The MAVLink ``time_boot_ms`` always comes from the
         client's own clock. ``attitude`` = ``(roll, pitch, yaw)`` rad (FRD w.r.t. NED, see
-        :mod:`spiral_avoid.mavlink.codec`); None: level at the heading of the latest ATTITUDE (0 without one).
+        :mod:`spiral_avoid.mavlink.encoder`); None: level at the heading of the latest ATTITUDE (0 without one).
         """
         if now is None:
             now = self._clock()

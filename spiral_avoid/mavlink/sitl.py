@@ -31,9 +31,9 @@ Who is listened to
       ``target_system`` / ``target_component`` (0 = broadcast) are ignored (``not_for_us``).
     * Datagrams longer than :data:`MAX_DATAGRAM_BYTES` are dropped undecoded (``malformed``).
     * **Setpoints are read as stock PX4 reads them** (``mavlink_receiver.cpp``,
-      ``handle_message_set_attitude_target``; :func:`~spiral_avoid.mavlink.codec.setpoint_kind`): an
+      ``handle_message_set_attitude_target``; :func:`~spiral_avoid.mavlink.records.setpoint_kind`): an
       attitude setpoint (attitude, yaw rate and thrust in use:
-      :data:`~spiral_avoid.mavlink.codec.SETPOINT_TYPE_MASK`, 3, what the bridge sends) flies the
+      :data:`~spiral_avoid.mavlink.constants.SETPOINT_TYPE_MASK`, 3, what the bridge sends) flies the
       quaternion's roll and pitch, the yaw rate and the thrust; a mask with the attitude and both
       roll/pitch rates ignored (the old 131) flies nothing and refreshes no offboard stream, as on
       PX4 (``setpoint_ignored``, logged, no STATUSTEXT since PX4 sends none). Stricter than PX4:
@@ -143,7 +143,7 @@ from spiral_avoid.mavlink.autopilot import (
     SetOutcome,
     autopilot_parameters,
 )
-from spiral_avoid.mavlink.codec import (
+from spiral_avoid.mavlink.constants import (
     DEFAULT_THRUST_FULL_SCALE_N,
     IGNORE_BODY_YAW_RATE,
     IGNORE_THROTTLE,
@@ -167,20 +167,21 @@ from spiral_avoid.mavlink.codec import (
     MSG_ID_HOME_POSITION,
     SETPOINT_TYPE_MASK,
     THRUST_BODY_SET,
+)
+from spiral_avoid.mavlink.datagram import DatagramDecoder, DecodeStats
+from spiral_avoid.mavlink.decoders import decode_message
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
+from spiral_avoid.mavlink.param_wire import param_from_wire
+from spiral_avoid.mavlink.records import (
     AttitudeSetpoint,
     Collision,
     CommandLong,
-    DatagramDecoder,
     DecodeError,
-    DecodeStats,
-    MavlinkEncoder,
     MavMessage,
     ParamRequestList,
     ParamRequestRead,
     ParamSet,
     SetMode,
-    decode_message,
-    param_from_wire,
 )
 from spiral_avoid.mavlink.signing import SigningConfig, SigningState
 
@@ -214,7 +215,7 @@ MAX_DATAGRAM_BYTES: Final[int] = 1500
 MTU", ``mavlink_receiver.cpp``); a client sends one frame (<= 280 bytes) per datagram, and parsing
 kilobytes of garbage costs the simulator's loop a millisecond each."""
 SIGNING_COUNTERS: Final[tuple[str, ...]] = ("signed", "unsigned_rejected", "bad_signature", "replayed", "too_old")
-"""Per-link signing counters (:class:`~spiral_avoid.mavlink.codec.DecodeStats` fields): accepted, then rejected."""
+"""Per-link signing counters (:class:`~spiral_avoid.mavlink.datagram.DecodeStats` fields): accepted, then rejected."""
 _SIGNING_REASONS: Final[dict[str, tuple[str, str]]] = {
     "unsigned_rejected": ("unsigned", "unsigned"),
     "bad_signature": ("bad_signature", "badly signed"),
@@ -896,10 +897,10 @@ class SitlMavlinkServer:
             self.stats.routed += 1
 
     def _on_setpoint(self, sp: AttitudeSetpoint, link: _Link, now: float) -> None:
-        """Fly what stock PX4 flies (:func:`~spiral_avoid.mavlink.codec.setpoint_kind`), refuse the rest.
+        """Fly what stock PX4 flies (:func:`~spiral_avoid.mavlink.records.setpoint_kind`), refuse the rest.
 
         As ``mavlink_receiver.cpp``: a mask with the attitude and both roll/pitch rates ignored
-        (e.g. :data:`~spiral_avoid.mavlink.codec.LEGACY_TYPE_MASK`) publishes nothing, not even
+        (e.g. :data:`~spiral_avoid.mavlink.constants.LEGACY_TYPE_MASK`) publishes nothing, not even
         offboard proof of life, and PX4 says nothing on the link: counted (``setpoint_ignored``) and
         logged here, no STATUSTEXT. Setpoints PX4 would fly but this vehicle cannot are refused with
         a reason (``bad_setpoint``, STATUSTEXT): body rates (not simulated), throttle ignored (PX4

@@ -14,14 +14,14 @@ from typing import Any, Final
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from spiral_avoid.mavlink.codec import (
+from spiral_avoid.mavlink.constants import (
     ARM_FORCE_MAGIC,
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-    PX4_MODES,
     SETPOINT_TYPE_MASK,
 )
+from spiral_avoid.mavlink.px4_modes import PX4_MODES
 
 
 class StubVehicle:
@@ -242,7 +242,7 @@ class MavlinkFuzzer:
         mav.seq = (mav.seq + 1) % 256
         return data
 
-    def datagram(self, kind: str | None = None) -> FuzzDatagram:
+    def datagram(self, kind: str | None = None) -> FuzzDatagram:  # noqa: C901 (over the size limits: to be split)
         """One datagram of ``kind`` (a random one of :attr:`kinds` if None)."""
         if kind is None:
             kind = self.kinds[int(self.rng.integers(len(self.kinds)))]

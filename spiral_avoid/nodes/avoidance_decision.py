@@ -33,7 +33,7 @@ no ground truth, so ``truth`` there means the image cue too (said once at start-
 
 The decision is taken once per node lifetime; later features are counted and ignored.
 
-Every input passes its gate first (:class:`~spiral_avoid.nodes.conversions.InputGate`): a message whose
+Every input passes its gate first (:class:`~spiral_avoid.nodes.input_gate.InputGate`): a message whose
 ``header.frame_id`` is not the contract's (empty for features, ``base_link_frd`` for attitude, ``odom_ned``
 for velocity; REP-103 ``base_link`` and ``odom``/``map`` are converted) is rejected
 (``rejected_<input>_frame``); beyond the topic's rate limit (30 Hz features,
@@ -54,29 +54,26 @@ from sensor_msgs.msg import Imu, JointState
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.decision import Decision, DecisionConfig, decide
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
+from spiral_avoid.core.history import StampedHistory
 from spiral_avoid.core.image_cue import ImageCue, ImageCueConfig, check_cue, image_overtaking_cue
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.size_rate import SizeEstimate
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
-from spiral_avoid.nodes.conversions import (
+from spiral_avoid.nodes.health import InputSpec, NodeHealth, logger
+from spiral_avoid.nodes.input_gate import GatedCallbackGroup, gated_subscription
+from spiral_avoid.nodes.messages import (
+    ATTITUDE_DEPTH,
     Attitude,
-    AttitudeBuffer,
-    GatedCallbackGroup,
-    InputSpec,
-    NodeHealth,
-    age_ok,
-    declare_local_params,
-    gated_subscription,
     joint_state,
-    logger,
-    now_s,
     parse_attitude,
     parse_features,
     parse_features_size,
     parse_velocity_ned,
 )
+from spiral_avoid.nodes.node_params import declare_local_params
+from spiral_avoid.nodes.stamps import age_ok, now_s
 
 NODE_NAME = "avoidance_decision"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
@@ -164,7 +161,7 @@ class AvoidanceDecisionNode(Node):
         if cue_choice == "truth":
             logger(self).info("overtaking_cue 'truth' is the in-process simulator's ground truth; the graph has "
                               "none and derives the overtaking cue from the image (overtaking_override: manual)")
-        self.attitudes = AttitudeBuffer()
+        self.attitudes: StampedHistory[Attitude] = StampedHistory(ATTITUDE_DEPTH, what="attitude")
         self.velocities: deque[tuple[float, tuple[float, float, float]]] = deque(maxlen=VELOCITY_HISTORY)
         self.image_cue: ImageCue | None = None
         self.overtaking_source = ""
@@ -200,7 +197,7 @@ class AvoidanceDecisionNode(Node):
         """Store a checked attitude sample."""
         a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
         if a is not None:
-            self.attitudes.add(a)
+            self.attitudes.add(a.t, a)
             self.health.count("attitudes_received")
 
     def on_velocity(self, msg: TwistStamped) -> None:

@@ -37,10 +37,10 @@ Publishes ``/avoidance/features`` (``sensor_msgs/JointState``), stamped with the
   standard deviation; ``size_ready`` (1/0) and ``size_frames`` are the size filter's, and
   ``expansion_std`` (1/s) the standard deviation of the expansion rate.
 
-Every input passes its gate first (:class:`~spiral_avoid.nodes.conversions.InputGate`): a message whose
+Every input passes its gate first (:class:`~spiral_avoid.nodes.input_gate.InputGate`): a message whose
 ``header.frame_id`` is not the contract's (``camera_frd`` for bearings and sizes, ``base_link_frd``
 for attitude; the REP-103 frames ``*_optical_frame`` and ``base_link`` are converted into them, see
-:func:`~spiral_avoid.nodes.conversions.to_native`) is rejected (``rejected_<input>_frame``), and beyond
+:func:`~spiral_avoid.nodes.native_frames.to_native`) is rejected (``rejected_<input>_frame``), and beyond
 the topic's rate limit (30 Hz bearings and sizes, 150 Hz attitude; :mod:`~spiral_avoid.nodes.topics`)
 messages are dropped (``dropped_<input>_flood``) and the input paused, so a flood cannot starve the node.
 
@@ -67,26 +67,25 @@ from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.geometry import Mat3, derotate_bearing, mount_from_rpy
+from spiral_avoid.core.history import SNAP_S, StampedHistory
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.rates import FeatureRateFilter, RateFilterConfig
 from spiral_avoid.core.size_rate import SizeEstimate, SizeFilterConfig, SizeRateFilter
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import declare_node_params, run_node, stamp_to_s
-from spiral_avoid.nodes.conversions import (
-    AttitudeBuffer,
-    GatedCallbackGroup,
-    InputSpec,
-    NodeHealth,
-    age_ok,
-    declare_local_params,
+from spiral_avoid.nodes.health import InputSpec, NodeHealth
+from spiral_avoid.nodes.input_gate import GatedCallbackGroup, gated_subscription
+from spiral_avoid.nodes.input_history import take_pending
+from spiral_avoid.nodes.messages import (
+    ATTITUDE_DEPTH,
+    Attitude,
     features_msg_from_estimate,
-    gated_subscription,
-    now_s,
     parse_angular_size,
     parse_attitude,
 )
-from spiral_avoid.nodes.input_history import SNAP_S, StampedHistory, take_pending
+from spiral_avoid.nodes.node_params import declare_local_params
+from spiral_avoid.nodes.stamps import age_ok, now_s
 
 NODE_NAME = "feature_ingest"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
@@ -125,7 +124,7 @@ class FeatureIngestNode(Node):
         """(stamp s, theta rad) of the sizes not fused yet, looked up by their bearing's stamp."""
         self._last_size_t: float | None = None
         self._last_bearing_t: float | None = None
-        self.attitudes = AttitudeBuffer()
+        self.attitudes: StampedHistory[Attitude] = StampedHistory(ATTITUDE_DEPTH, what="attitude")
         self.health = NodeHealth(
             self,
             {
@@ -156,7 +155,7 @@ class FeatureIngestNode(Node):
         """Store a checked attitude sample."""
         a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
         if a is not None:
-            self.attitudes.add(a)
+            self.attitudes.add(a.t, a)
             self.health.count("attitudes_received")
             waiting = self._waiting
             if waiting is not None and a.t >= waiting[0] - SNAP_S:
@@ -244,7 +243,7 @@ class FeatureIngestNode(Node):
         if self._waiting is not None:  # the previous frame still waits: it goes with what there is
             self.health.count("bearings_attitude_late")
             self._release_waiting()
-        latest = self.attitudes.latest
+        latest = self.attitudes.latest()
         if self.attitude_wait_s > 0.0 and (latest is None or latest.t < t - SNAP_S):
             self._waiting = (t, p)
             self.wait_timer.reset()

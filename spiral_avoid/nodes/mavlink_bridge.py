@@ -10,7 +10,7 @@ offboard handshake.
 
 Setpoints out (``/setpoint/active`` -> ``SET_ATTITUDE_TARGET``, type mask 3: attitude + body yaw
 rate + normalised thrust ``F / thrust_full_scale_n``, what stock PX4 offboard and ArduPilot GUIDED fly,
-see :mod:`spiral_avoid.mavlink.codec`)
+see :mod:`spiral_avoid.mavlink.encoder`)
     Roll and pitch are the velocity-holding loop's (:class:`~spiral_avoid.core.velocity_hold.VelocityHold`,
     the plant's law and gains ``velocity_kp_per_s``, ``velocity_ki_per_s2``, ``max_tilt_rad``), run
     here on the autopilot's LOCAL_POSITION_NED velocity and ATTITUDE yaw at every send, restarted
@@ -136,6 +136,7 @@ from std_msgs.msg import String
 
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
+from spiral_avoid.core.geometry import quaternion_from_euler
 from spiral_avoid.core.local_params import (
     LOCAL_SCHEMA,
     REGULAR_CONTROL,
@@ -157,27 +158,15 @@ from spiral_avoid.mavlink.client import (
     Reject,
     SendResult,
 )
-from spiral_avoid.mavlink.codec import (
-    DEFAULT_THRUST_FULL_SCALE_N,
-    MAV_STATE_CRITICAL,
-    Attitude,
-    Heartbeat,
-    LocalPosition,
-)
+from spiral_avoid.mavlink.constants import DEFAULT_THRUST_FULL_SCALE_N, MAV_STATE_CRITICAL
+from spiral_avoid.mavlink.records import Attitude, Heartbeat, LocalPosition
 from spiral_avoid.mavlink.signing import SigningConfig, config_from_params
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, run_node, stamp_to_s
-from spiral_avoid.nodes.conversions import (
-    GatedCallbackGroup,
-    InputSpec,
-    NodeHealth,
-    declare_local_params,
-    gated_subscription,
-    logger,
-    now_s,
-    quaternion_from_euler,
-    time_msg,
-)
+from spiral_avoid.nodes.health import InputSpec, NodeHealth, logger
+from spiral_avoid.nodes.input_gate import GatedCallbackGroup, gated_subscription
+from spiral_avoid.nodes.node_params import declare_local_params
+from spiral_avoid.nodes.stamps import now_s, time_msg
 
 NODE_NAME = "mavlink_bridge"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
@@ -277,7 +266,7 @@ def parse_setpoint(msg: JointState) -> tuple[float, float, float]:
 class MavlinkBridgeNode(Node):
     """The MAVLink bridge as a node; ``kwargs`` go to :class:`rclpy.node.Node` (context, overrides)."""
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, **kwargs: Any) -> None:  # noqa: PLR0915 (over the size limits: to be split)
         super().__init__(NODE_NAME, **kwargs)
         p = declare_local_params(self, LOCAL, bridge_param_defaults())
         self.params = p

@@ -110,10 +110,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
+from spiral_avoid.core.geometry import quaternion_from_euler
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.outcome import MinRange
 from spiral_avoid.mavlink.autopilot import MC_YAWRATE_MAX_RADPS, OffboardAutopilot, Parameter, constant_parameter
-from spiral_avoid.mavlink.codec import DEFAULT_THRUST_FULL_SCALE_N
+from spiral_avoid.mavlink.constants import DEFAULT_THRUST_FULL_SCALE_N
 from spiral_avoid.mavlink.signing import SigningConfig, config_from_params
 from spiral_avoid.mavlink.sitl import (
     DEFAULT_COMMAND_SENDERS,
@@ -125,16 +126,12 @@ from spiral_avoid.mavlink.sitl import (
 )
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
-from spiral_avoid.nodes.conversions import (
-    NodeHealth,
-    angular_size_msg,
-    declare_local_params,
-    logger,
-    quaternion_from_euler,
-    time_msg,
-)
+from spiral_avoid.nodes.health import NodeHealth, logger
 from spiral_avoid.nodes.mavlink_bridge import declare_regular_control
+from spiral_avoid.nodes.messages import angular_size_msg
 from spiral_avoid.nodes.naming import status_name
+from spiral_avoid.nodes.node_params import declare_local_params
+from spiral_avoid.nodes.stamps import time_msg
 from spiral_avoid.sim.camera import CameraConfig, SphericalCamera
 from spiral_avoid.sim.encounters import (
     KINDS,
@@ -252,7 +249,7 @@ def make_encounter(kind: str, seed: int, encounter_json: str, params: dict[str, 
 class QuadrotorSimNode(Node):
     """The simulator as a node; ``kwargs`` go to :class:`rclpy.node.Node` (context, overrides)."""
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, **kwargs: Any) -> None:  # noqa: PLR0915 (over the size limits: to be split)
         super().__init__(NODE_NAME, **kwargs)
         self.params = declare_node_params(self, NODE_NAME)
         local = declare_local_params(self, LOCAL_SCHEMA[NODE_NAME], LOCAL_DEFAULTS)
@@ -475,7 +472,7 @@ class QuadrotorSimNode(Node):
             self._wait_sockets(min(_HOLD_REPUBLISH_S, max(0.0, next_clock - time.monotonic())))
             self.server.poll(self._server_now())
 
-    def _loop(self) -> None:
+    def _loop(self) -> None:  # noqa: C901, PLR0915 (over the size limits: to be split)
         wall_step = self.period_s / self.rtf
         clock_delay = self.clock_delay_fraction * wall_step
         timeout = float(self.local["startup_timeout_s"])

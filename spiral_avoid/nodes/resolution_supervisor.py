@@ -88,6 +88,7 @@ from std_msgs.msg import Float64, String
 
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.history import StampedHistory
 from spiral_avoid.core.local_params import LOCAL_SCHEMA, SUPERVISOR_VPC_KEYS
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.supervisor import (
@@ -101,26 +102,22 @@ from spiral_avoid.core.supervisor import (
 )
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
-from spiral_avoid.nodes.conversions import (
+from spiral_avoid.nodes.health import InputSpec, NodeHealth, logger
+from spiral_avoid.nodes.input_gate import GatedCallbackGroup, gated_subscription
+from spiral_avoid.nodes.input_history import take_pending
+from spiral_avoid.nodes.messages import (
     Attitude,
-    GatedCallbackGroup,
-    InputSpec,
-    NodeHealth,
     Reference,
     VPCOutput,
-    age_ok,
-    declare_local_params,
-    gated_subscription,
     joint_state,
-    logger,
-    now_s,
     parse_attitude,
     parse_reference,
     parse_velocity,
     parse_vpc_output,
 )
-from spiral_avoid.nodes.input_history import StampedHistory, take_pending
 from spiral_avoid.nodes.naming import status_name
+from spiral_avoid.nodes.node_params import declare_local_params
+from spiral_avoid.nodes.stamps import age_ok, now_s
 
 NODE_NAME = "resolution_supervisor"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
@@ -260,7 +257,7 @@ class ResolutionSupervisorNode(Node):
         self.setpoint_pub = self.create_publisher(JointState, topics.SETPOINT.name, topics.qos_for(topics.SETPOINT))
         self.j_psi_pub = self.create_publisher(Float64, topics.J_PSI.name, topics.qos_for(topics.J_PSI))
         self.mode_pub = self.create_publisher(String, topics.MODE.name, topics.qos_for(topics.MODE))
-        # Every input behind a gate (frame_id, rate limit; nodes/conversions.py): a flood of any of them
+        # Every input behind a gate (frame_id, rate limit; nodes/input_gate.py): a flood of any of them
         # is cut to its bucket and paused, so it cannot starve the 40 Hz tick.
         h, g = self.health, GatedCallbackGroup()
         self.input_group = g

@@ -40,7 +40,7 @@ Without a reference (before k_d) or with stale inputs nothing is published; the 
 :mod:`spiral_avoid.core.vpc`: a state outside the model's envelope, slacks or a cost no sane plan
 has) is a fallback like a failed one, counted as ``vpc_degenerate`` too.
 
-Every input passes its gate first (:class:`~spiral_avoid.nodes.conversions.InputGate`): a message whose
+Every input passes its gate first (:class:`~spiral_avoid.nodes.input_gate.InputGate`): a message whose
 ``header.frame_id`` is not the contract's (empty for reference and features, ``base_link_frd``
 for attitude, ``odom_ned`` for velocity; REP-103 ``base_link`` and ``odom``/``map`` are converted) is
 rejected (``rejected_<input>_frame``); beyond the topic's rate limit (5 Hz reference, 30 Hz features,
@@ -67,32 +67,29 @@ from std_msgs.msg import Float64
 
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.history import StampedHistory
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.vpc import DEGENERATE_STATUS, SphericalVPC, VPCResult
 from spiral_avoid.core.vpc_model import VPCConfig, paper_cost
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import declare_node_params, run_node
-from spiral_avoid.nodes.conversions import (
+from spiral_avoid.nodes.health import InputSpec, NodeHealth, logger
+from spiral_avoid.nodes.input_gate import GatedCallbackGroup, gated_subscription
+from spiral_avoid.nodes.input_history import take_pending
+from spiral_avoid.nodes.messages import (
     FALLBACK_FRAME,
     Attitude,
-    GatedCallbackGroup,
-    InputSpec,
-    NodeHealth,
     Reference,
-    age_ok,
-    declare_local_params,
-    gated_subscription,
     joint_state,
-    logger,
-    now_s,
     parse_attitude,
     parse_features,
     parse_reference,
     parse_velocity,
     vpc_output_names,
 )
-from spiral_avoid.nodes.input_history import StampedHistory, take_pending
+from spiral_avoid.nodes.node_params import declare_local_params
+from spiral_avoid.nodes.stamps import age_ok, now_s
 
 NODE_NAME = "vpc_controller"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]

@@ -223,7 +223,7 @@ class QuadrotorPlant:
         """Level hover thrust ``m g``, N (``z_ddot = 0`` with no tilt and no vertical drag)."""
         return self.cfg.mass_kg * self.cfg.gravity_mps2
 
-    def step(
+    def step(  # noqa: PLR0915 (the inlined integration loop: speed (sim/plant.py docstring))
         self,
         thrust_n: float,
         yaw_rate_cmd_radps: float,
