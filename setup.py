@@ -33,6 +33,7 @@ setup(
             "resolution_supervisor = spiral_avoid.nodes.resolution_supervisor:main",
             "mavlink_bridge = spiral_avoid.nodes.mavlink_bridge:main",
             "quadrotor_sim = spiral_avoid.nodes.quadrotor_sim:main",
+            "container = spiral_avoid.nodes.container:main",  # several nodes in one process (--nodes a,b)
             "recorder = spiral_avoid.bags.recorder:main",
             # user tools
             "spiral-avoid-launch = spiral_avoid.launch:main",

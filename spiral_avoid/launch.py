@@ -101,6 +101,14 @@ without cross-talk (each picks its own free UDP ports); the outcome's ``namespac
 ``encounter_received`` (what its own simulator published) show it. Without ``--namespace`` the names
 on the wire are the root-namespace ones, as before.
 
+Composition (``--compose SPEC``: ``none``, ``all``, ``avoidance`` or groups ``a+b,c+d``, checked like every
+argument): each group runs in one process, :mod:`spiral_avoid.nodes.container` (one context, one executor,
+still over topics), with the same ROS arguments a node of it would get alone (rcl applies the parameter
+files by node name). Every node of a group is the same child: when the container dies or hangs, each of
+its nodes is reported died or hung, each gets its exit status in ``nodes_exit_codes``, and its log is
+``<log dir>/a+b.log``. With ``--realtime`` a group runs at its highest member's priority (one process, one
+policy: the container applies the largest ``realtime_priority`` of its nodes).
+
 Exit status: 0 when the encounter finished and every node exited cleanly (status 0) when asked,
 1 when a node died or hung (whether the flight went on, status ``degraded``, or not, ``node_died`` /
 ``node_hung``) or did not stop cleanly, 2 for bad arguments or parameters (nothing started), 3 on a
@@ -127,7 +135,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -184,6 +192,19 @@ SUPERVISOR = "resolution_supervisor"
 BRIDGE = "mavlink_bridge"
 AVOIDANCE_NODES = ("feature_ingest", "avoidance_decision", "vpc_controller")
 """The nodes whose loss the supervisor catches (its ``watched_nodes``)."""
+CONTAINER_MODULE = "spiral_avoid.nodes.container"
+"""What runs a ``--compose`` group of nodes in one process (:mod:`spiral_avoid.nodes.container`)."""
+COMPOSE_PRESETS: dict[str, tuple[tuple[str, ...], ...]] = {
+    "none": (),
+    "all": (NODES,),
+    "avoidance": ((*AVOIDANCE_NODES, SUPERVISOR),),
+}
+"""``--compose`` names: no group (one process per node), every node in one process, the four avoidance
+nodes in one process (simulator and bridge separate)."""
+DEFAULT_COMPOSE = "none"
+"""``--compose`` default. ``python -m spiral_avoid.bench.graph --compare-compose`` (README, "Composition"):
+composing saved 13-14 % of the graph's CPU but no composition was better on the jitter and latency tails,
+and a group is one failure domain (it gives up the fail-operational isolation), so one process per node."""
 HEARTBEAT_PERIOD_S = 0.1
 """``diagnostics_period_s`` (wall s) the launcher gives the avoidance nodes: their heartbeat."""
 SUPERVISOR_HEARTBEAT_TIMEOUT_S = 0.4
@@ -326,6 +347,10 @@ class GraphConfig:
     """MAVLink 2 signing key file for the simulator's links and the bridge; None = unsigned links."""
     signing_state_dir: Path | None = None
     """Directory of the links' signing timestamp files (None = :func:`default_signing_state_dir`)."""
+    compose: tuple[tuple[str, ...], ...] = ()
+    """Groups of nodes that each run in one process (:func:`parse_compose`); every other node runs alone."""
+    compose_executor: str = "single"
+    """The executor of each ``--compose`` group (:data:`spiral_avoid.nodes.container.EXECUTORS`)."""
     namespace: str = ""
     """ROS namespace of every node, the monitor and the recorder (``/uav1``; '' = none, the root): the
     graph's topics are ``/uav1/...`` and its sim clock ``/uav1/clock`` (see :mod:`spiral_avoid.nodes.naming`)."""
@@ -399,6 +424,25 @@ def namespaced_sections(doc: Mapping[str, Any], namespace: str) -> dict[str, Any
     return {(k if str(k).startswith("/") else f"{namespace}/{k}"): v for k, v in doc.items()}
 
 
+def parse_compose(spec: str) -> tuple[tuple[str, ...], ...]:
+    """``--compose``: a name of :data:`COMPOSE_PRESETS` or explicit groups ``a+b,c+d`` (each node in at most
+    one group) -> the groups; raises :class:`LaunchArgumentError` in one line."""
+    if spec in COMPOSE_PRESETS:
+        return COMPOSE_PRESETS[spec]
+    groups = tuple(tuple(n.strip() for n in g.split("+")) for g in spec.split(","))
+    names = [n for g in groups for n in g]
+    hint = f"a name ({', '.join(COMPOSE_PRESETS)}) or groups of nodes like feature_ingest+avoidance_decision,..."
+    if not spec.strip() or any(not n for n in names):
+        raise LaunchArgumentError(f"--compose {spec!r}: expected {hint}")
+    unknown = [n for n in names if n not in NODES]
+    if unknown:
+        raise LaunchArgumentError(f"--compose: unknown node {unknown[0]!r} (nodes: {', '.join(NODES)})")
+    repeated = [n for n in NODES if names.count(n) > 1]
+    if repeated:
+        raise LaunchArgumentError(f"--compose: node {repeated[0]!r} is in more than one place")
+    return groups
+
+
 class Graph:
     """The six node processes of one run (and the recorder, when recording): start, watch, stop (no orphans)."""
 
@@ -423,6 +467,19 @@ class Graph:
         """Every child, in start order: the recorder (when recording) first, then the nodes."""
         return ((RECORDER,) if self.cfg.record_dir is not None else ()) + NODES
 
+    def processes(self) -> list[tuple[str, tuple[str, ...]]]:
+        """Every child process in start order: (label, the nodes it runs). A ``--compose`` group starts
+        where its first node would have (labelled ``a+b``), every other child alone."""
+        group_of = {n: g for g in self.cfg.compose for n in g}
+        out: list[tuple[str, tuple[str, ...]]] = []
+        seen: set[str] = set()
+        for name in self.names:
+            if name not in seen:
+                group = group_of.get(name, (name,))
+                seen.update(group)
+                out.append(("+".join(group), group))
+        return out
+
     def waited_for(self) -> list[str]:
         """What the simulator waits for before sim time starts: every other child (and the monitor when plotting)."""
         names = [n for n in self.names if n != SIM]
@@ -435,7 +492,9 @@ class Graph:
         return namespaced_sections(out, self.cfg.namespace)
 
     def command(self, name: str) -> list[str]:
-
+        """The command line of child ``name``: a node, the recorder, or a ``--compose`` group ``a+b``."""
+        if "+" in name:
+            return self.container_command(tuple(name.split("+")))
         if name == RECORDER:
             assert self.cfg.record_dir is not None
             return [sys.executable, "-m", "spiral_avoid.bags.recorder", "--out", str(self.cfg.record_dir), "--all",
@@ -447,6 +506,24 @@ class Graph:
         if name != SIM:
             cmd += ["-p", "use_sim_time:=true"]
         return [*cmd, "--params-file", str(self.overrides_file)]
+
+    def container_command(self, group: tuple[str, ...]) -> list[str]:
+        """One process for ``group``: the same ROS arguments as each node's own, since rcl applies the
+        parameter files' sections by node name. Sim time: every node but the simulator; with the simulator in
+        the group, as per-node sections of a file of its own (:meth:`sim_time_file`), ``-p`` rules cannot
+        name a node in a namespace."""
+        cmd = [sys.executable, "-m", CONTAINER_MODULE, "--nodes", ",".join(group),
+               "--executor", self.cfg.compose_executor, "--ros-args",
+               *ros_args(self.cfg.namespace), "--params-file", str(self.node_params_file)]
+        if SIM not in group:
+            cmd += ["-p", "use_sim_time:=true"]
+        else:
+            cmd += ["--params-file", str(self.sim_time_file(group))]
+        return [*cmd, "--params-file", str(self.overrides_file)]
+
+    def sim_time_file(self, group: tuple[str, ...]) -> Path:
+        """The ``use_sim_time: true`` sections of a group holding the simulator (written by :meth:`start`)."""
+        return self.log_dir / f"sim_time.{'+'.join(group)}.yaml"
 
     @property
     def node_params_file(self) -> Path:
@@ -463,11 +540,14 @@ class Graph:
             doc = yaml.safe_load(self.params_file.read_text(encoding="utf-8")) or {}
             self.node_params_file.write_text(yaml.safe_dump(namespaced_sections(doc, self.cfg.namespace),
                                                             width=1_000_000, sort_keys=False))
-        for name in self.names:
-            log_path = self.log_dir / f"{name}.log"
+        for label, group in self.processes():
+            if len(group) > 1 and SIM in group:
+                doc = {n: {"ros__parameters": {"use_sim_time": True}} for n in group if n != SIM}
+                self.sim_time_file(group).write_text(yaml.safe_dump(namespaced_sections(doc, self.cfg.namespace)))
+            log_path = self.log_dir / f"{label}.log"
             log_file = log_path.open("wb")
             popen = subprocess.Popen(
-                self.command(name),
+                self.command(label),
                 stdin=subprocess.DEVNULL,
                 stdout=log_file,
                 stderr=subprocess.STDOUT,
@@ -475,14 +555,26 @@ class Graph:
                 start_new_session=True,
                 preexec_fn=_die_with_parent,
             )
-            self.children[name] = Child(name, popen, log_path, log_file)
+            child = Child(label, popen, log_path, log_file)
+            for name in group:  # a composed group: each of its nodes is this child (its failures, exit status)
+                self.children[name] = child
 
     def dead(self) -> list[Child]:
         """Children that have exited."""
         return [c for c in self.children.values() if c.poll() is not None]
 
     def pids(self) -> dict[str, int]:
+        """Per node (and recorder) its process id; the nodes of a ``--compose`` group share one."""
         return {n: c.pid for n, c in self.children.items()}
+
+    def process_pids(self) -> dict[str, int]:
+        """Per child process (a ``--compose`` group labelled ``a+b``) its process id, each process once."""
+        return {c.name: c.pid for c in self._unique(self.children.values())}
+
+    @staticmethod
+    def _unique(children: Iterable[Child]) -> list[Child]:
+        """Each child process once (the nodes of a ``--compose`` group share theirs), in order."""
+        return list({id(c): c for c in children}.values())
 
     def stop(self, *, grace_s: float = 10.0, term_s: float = 3.0) -> dict[str, int | None]:
         """Stop the nodes, then the recorder (so it records to the end); returns every child's exit code.
@@ -490,13 +582,14 @@ class Graph:
         Each group: SIGINT to every live child's process group, wait up to ``grace_s``, then SIGTERM,
         then SIGKILL.
         """
-        for c in self.children.values():  # a stopped (SIGSTOP) child acts on no other signal until continued
+        for c in self._unique(self.children.values()):  # a stopped (SIGSTOP) child acts on no other signal
             if c.poll() is None:
                 with contextlib.suppress(ProcessLookupError, PermissionError):
                     os.killpg(c.pid, signal.SIGCONT)
-        self._stop([c for n, c in self.children.items() if n != RECORDER], grace_s=grace_s, term_s=term_s)
+        nodes = self._unique(c for n, c in self.children.items() if n != RECORDER)
+        self._stop(nodes, grace_s=grace_s, term_s=term_s)
         self._stop([c for n, c in self.children.items() if n == RECORDER], grace_s=grace_s, term_s=term_s)
-        for c in self.children.values():
+        for c in self._unique(self.children.values()):
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(c.pid, signal.SIGKILL)  # anything left in the child's group (it had none)
             c.log_file.close()
@@ -1359,7 +1452,7 @@ class _Signals:
         self.count += 1
 
 
-def run_graph(
+def run_graph(  # noqa: C901, PLR0915 (over the size limits: to be split)
     cfg: GraphConfig,
     *,
     quiet: bool = False,
@@ -1395,7 +1488,8 @@ def run_graph(
             + f", logs {graph.log_dir}",
             file=sys.stderr,
         )
-        print("  started " + ", ".join(f"{n} (pid {p})" for n, p in graph.pids().items()), file=sys.stderr, flush=True)
+        print("  started " + ", ".join(f"{n} (pid {p})" for n, p in graph.process_pids().items()), file=sys.stderr,
+              flush=True)
         mon = monitor_factory() if monitor_factory is not None else Monitor(collect_flight=cfg.plot_path is not None,
                                                                             namespace=cfg.namespace)
         budget = timeout_s if timeout_s is not None else cfg.startup_timeout_s + 3.0 * cfg.fly_s / cfg.rate + 60.0
@@ -1543,6 +1637,7 @@ def check_args(args: argparse.Namespace) -> None:
         check_namespace(args.namespace)
     except ValueError as exc:
         raise LaunchArgumentError(f"--namespace {exc}") from exc
+    parse_compose(getattr(args, "compose", DEFAULT_COMPOSE))
     if args.record is not None and args.record.exists():
         raise LaunchArgumentError(f"--record {args.record}: already exists (the bag directory must be new)")
     if getattr(args, "foxglove", None) is not None:
@@ -1751,6 +1846,15 @@ def build_parser() -> argparse.ArgumentParser:
         "with a warning); lowers the 40 Hz period's jitter on a loaded machine",
     )
     ap.add_argument(
+        "--compose",
+        default=DEFAULT_COMPOSE,
+        metavar="SPEC",
+        help="run nodes together in one process and executor (spiral_avoid.nodes.container), still over topics: "
+        "none (one process per node), all, avoidance (the four avoidance nodes; sim and bridge separate) or "
+        "groups like feature_ingest+avoidance_decision,vpc_controller+resolution_supervisor "
+        f"(default {DEFAULT_COMPOSE})",
+    )
+    ap.add_argument(
         "--stop-on-node-failure",
         action="store_true",
         help="stop every node when one dies or hangs (default: report it and keep the flight going to its end, "
@@ -1812,6 +1916,7 @@ def config_from_args(args: argparse.Namespace) -> GraphConfig:
         signing_key=args.signing_key,
         signing_state_dir=args.signing_state_dir,
         namespace=check_namespace(args.namespace),
+        compose=parse_compose(args.compose),
     )
     check_graph_config(cfg)
     return cfg

@@ -24,7 +24,7 @@ from spiral_avoid.bench.graph import (
     realtime_to_monotonic_offset,
 )
 from spiral_avoid.bench.stall_witness import StallWitness
-from spiral_avoid.mavlink.codec import MavlinkEncoder
+from spiral_avoid.mavlink.encoder import MavlinkEncoder
 
 T = 0.025
 

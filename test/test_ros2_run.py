@@ -169,7 +169,11 @@ def test_each_ros_executable_starts_its_node_and_exits_cleanly_on_sigint(install
         f"-p offboard_remote_port:={_free_port()}",
         "mavlink_bridge": "-p listen_port:=0",
     }
-    pre = {"recorder": f"--out '{tmp_path / 'bag'}' --all"}
+    # the container runs one node here, in a namespace of its own so its status does not mix with the
+    # stand-alone avoidance_decision's
+    pre = {"recorder": f"--out '{tmp_path / 'bag'}' --all", "container": "--nodes avoidance_decision"}
+    extra["container"] = "-r __ns:=/container_check"
+    status_of = {"container": "container_check/avoidance_decision"}
     lib = install / PKG / "lib" / PKG
     env = {k: v for k, v in os.environ.items() if k not in ("AMENT_PREFIX_PATH", "PYTHONPATH")}
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
@@ -187,9 +191,10 @@ def test_each_ros_executable_starts_its_node_and_exits_cleanly_on_sigint(install
         with Harness() as h:
             diags = h.collect(topics.DIAGNOSTICS, DiagnosticArray)
             up = h.spin_until(
-                lambda: all(node_status(diags, n) is not None or procs[n].poll() is not None for n in exes), 60.0
+                lambda: all(node_status(diags, status_of.get(n, n)) is not None or procs[n].poll() is not None
+                            for n in exes), 60.0
             )
-            silent = [n for n in exes if node_status(diags, n) is None]
+            silent = [n for n in exes if node_status(diags, status_of.get(n, n)) is None]
         early = {n: p.poll() for n, p in procs.items() if p.poll() is not None}
         for p in procs.values():
             if p.poll() is None:

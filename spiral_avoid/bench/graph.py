@@ -1,7 +1,7 @@
 """Graph benchmark: the 40 Hz loop of the full six-process graph at real time (rate 1).
 
 ``python -m spiral_avoid.bench.graph [--quick] [--duration S] [--scheduling both|normal|realtime]
-[--seed N] [--json]``
+[--compose SPEC | --compare-compose SPEC] [--seed N] [--json]``
 
 Brings the graph up with :mod:`spiral_avoid.launch` and flies ``--duration`` s of sim time (default
 300 s, ``--quick`` 20 s) of a collision encounter whose stopping criterion does not fire (per-axis-3d seed 5),
@@ -30,6 +30,11 @@ normal scheduling (the baseline) and with the launcher's ``--realtime`` (every n
   one are counted separately.
 * **CPU per node**: ``(utime + stime)`` from ``/proc/<pid>/stat`` over the running phase, in % of
   one core; also the benchmark process itself (probe + tap + the launcher's monitor).
+
+Composition (``spiral-avoid-launch --compose``): ``--compose SPEC`` runs every mode with that grouping;
+``--compare-compose SPEC`` instead flies, with normal scheduling and in one invocation, one process per
+node (``none``) and then ``SPEC``, and prints both and the ratio of the graph's total CPU (every node
+process, the benchmark's own aside).
 
 Prints a table per scheduling mode; ``--json`` adds one JSON object as the last line. Exit status:
 0, or that of the first launch that failed.
@@ -61,9 +66,11 @@ from typing import Any
 import numpy as np
 
 from spiral_avoid.bench.stall_witness import StallWitness
+from spiral_avoid.core.errors import SpiralAvoidError
 from spiral_avoid.core.params import load_params
-from spiral_avoid.launch import Graph, GraphConfig, Monitor, free_udp_port, run_graph
-from spiral_avoid.mavlink.codec import DatagramDecoder, thrust_to_normalized
+from spiral_avoid.launch import DEFAULT_COMPOSE, Graph, GraphConfig, Monitor, free_udp_port, parse_compose, run_graph
+from spiral_avoid.mavlink.datagram import DatagramDecoder
+from spiral_avoid.mavlink.records import thrust_to_normalized
 from spiral_avoid.nodes.realtime import GRAPH_PRIORITIES
 from spiral_avoid.sim.encounters import EncounterConfig, generate_encounter
 
@@ -78,6 +85,8 @@ LOOP_NODES = (
     ("mavlink_bridge", "SET_ATTITUDE_TARGET sent"),
 )
 """Nodes that time their own 40 Hz loop, and what each one times."""
+BENCH_PROCESS = "bench (monitor + tap)"
+"""CPU key of the benchmark's own process (not part of the graph's total)."""
 WIRE = "wire"
 """Key of the SET_ATTITUDE_TARGET kernel receive times among the loops."""
 
@@ -244,7 +253,7 @@ class CpuSampler:
 
     def hook(self, mon: Monitor, graph: Graph) -> None:
         phase = mon.sim().get("phase", "")
-        pids = {**graph.pids(), "bench (monitor + tap)": os.getpid()}
+        pids = {**graph.process_pids(), BENCH_PROCESS: os.getpid()}
         if self.t_start is None and phase == "running":
             self.t_start = time.monotonic()
             self.start = {n: c for n, p in pids.items() if (c := cpu_seconds(p)) is not None}
@@ -424,6 +433,7 @@ def analyse(
     res["vpc_solve"] = summary_ms(mon.solve_times)
     res["vpc_outputs"] = sum(1 for k in mon.vpc if k0 <= k <= k1)
     res["cpu_percent_of_one_core"] = {k: round(v, 1) for k, v in cpu.percent().items()}
+    res["graph_cpu_percent_of_one_core"] = round(sum(v for k, v in cpu.percent().items() if k != BENCH_PROCESS), 1)
     return res
 
 
@@ -433,7 +443,10 @@ def print_report(res: Mapping[str, Any], out: Any) -> None:
                 f"max {s['max_ms']:8.3f} ms{extra}")
 
     print(
-        f"[{res['mode']}] {res['duration_s']:g} s of sim time at rate {res['rate']:g}, encounter "
+        f"[{res['mode']}, compose {res.get('compose', 'none')}"
+        f"{'' if res.get('compose', 'none') == 'none' else ' (' + str(res.get('compose_executor')) + ' executor)'}] "
+        f"{res['duration_s']:g} s of sim time at rate "
+        f"{res['rate']:g}, encounter "
         f"{res['encounter']} (outcome {res['outcome']}, {res.get('vpc_outputs', 0)} VPC outputs), "
         f"{os.cpu_count()} CPUs, load before {res['load_before']:.2f}",
         file=out,
@@ -468,7 +481,7 @@ def print_report(res: Mapping[str, Any], out: Any) -> None:
     print(row("/clock published -> VPC tick", res["clock_to_vpc_tick"]), file=out)
     print(row("VPC solve (wall, in node)", res["vpc_solve"]), file=out)
     cpu = ", ".join(f"{k} {v:.1f}" for k, v in sorted(res["cpu_percent_of_one_core"].items(), key=lambda kv: -kv[1]))
-    print(f"  CPU, % of one core: {cpu}", file=out)
+    print(f"  CPU, % of one core: {cpu}; the graph's total {res['graph_cpu_percent_of_one_core']:.1f}", file=out)
     sched = res["scheduling"]
     print(f"  scheduling: {sched.get('vpc_controller', '?')} (vpc_controller)", file=out)
     if res["mode"] == "realtime":
@@ -489,7 +502,8 @@ def finite_or_none(obj: Any) -> Any:
 
 
 def bench_once(
-    realtime: bool, duration: float, rate: float, seed: int, *, keep_traces: bool = False
+    realtime: bool, duration: float, rate: float, seed: int, *, keep_traces: bool = False, compose: str = "none",
+    executor: str = "single",
 ) -> tuple[int, dict[str, Any]]:
     """One launch of the graph with the tap and the probe; (launch exit status, results)."""
     params = load_params()
@@ -518,6 +532,8 @@ def bench_once(
         sim_overrides={"offboard_remote_port": tap.port},
         node_overrides={name: {"timing_trace_dir": str(trace_dir)} for name, _ in LOOP_NODES},
         realtime=realtime,
+        compose=parse_compose(compose),
+        compose_executor=executor,
     )
     try:
         code, rec = run_graph(cfg, quiet=True, on_spin=cpu.hook, monitor_factory=factory)
@@ -529,6 +545,8 @@ def bench_once(
     res.update(
         {
             "mode": "realtime" if realtime else "normal",
+            "compose": compose,
+            "compose_executor": executor,
             "duration_s": duration,
             "rate": rate,
             "period_s": period,
@@ -547,6 +565,46 @@ def bench_once(
     return code, res
 
 
+def run_plan(scheduling: str, compose: str, compare: str | None) -> list[tuple[bool, str]]:
+    """The runs of one invocation: (realtime, compose spec) each."""
+    if compare is not None:
+        return [(False, "none"), (False, compare)]
+    modes = {"both": (False, True), "normal": (False,), "realtime": (True,)}[scheduling]
+    return [(rt, compose) for rt in modes]
+
+
+def print_comparison(base: Mapping[str, Any], comp: Mapping[str, Any], out: Any) -> None:
+    """The issue-10 targets side by side: separate processes vs composed, normal scheduling."""
+    def get(res: Mapping[str, Any], *keys: str) -> float:
+        v: Any = res
+        for k in keys:
+            v = v.get(k, {}) if isinstance(v, Mapping) else {}
+        return float(v) if isinstance(v, int | float) else math.nan
+
+    def unexplained(res: Mapping[str, Any]) -> int:
+        missed = res.get("missed", {}).get("vpc_controller", 0)
+        return int(missed - res.get("missed_near_stall", {}).get("vpc_controller", 0))
+
+    print(f"compose none vs {comp.get('compose')} (normal scheduling):", file=out)
+    rows = [
+        ("VPC control-period jitter p50 ms", ("jitter", "vpc_controller", "p50_ms"), "<= 1 at p99"),
+        ("VPC control-period jitter p99 ms", ("jitter", "vpc_controller", "p99_ms"), "<= 1"),
+        ("wire jitter p99 ms", ("jitter", WIRE, "p99_ms"), ""),
+        ("VPC tick -> wire p50 ms", ("vpc_tick_to_wire", "p50_ms"), ""),
+        ("VPC tick -> wire p99 ms", ("vpc_tick_to_wire", "p99_ms"), "<= 2"),
+        ("graph CPU, % of one core", ("graph_cpu_percent_of_one_core",), "<= half of none"),
+    ]
+    for label, keys, target in rows:
+        print(f"  {label:34s} {get(base, *keys):9.3f}  {get(comp, *keys):9.3f}   target {target}", file=out)
+    for res in (base, comp):
+        print(f"  missed VPC ticks [{res.get('compose')}]: {res.get('missed', {}).get('vpc_controller')} "
+              f"({unexplained(res)} not explained by a machine stall); wire {res.get('missed', {}).get(WIRE)}",
+              file=out)
+    b, c = get(base, "graph_cpu_percent_of_one_core"), get(comp, "graph_cpu_percent_of_one_core")
+    if b > 0.0:
+        print(f"  graph CPU composed / separate: {c / b:.2f}", file=out)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m spiral_avoid.bench.graph", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help=f"{QUICK_DURATION_S:g} s of sim time per mode (CI)")
@@ -559,6 +617,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         default="both",
         help="normal scheduling (the baseline), the launcher's --realtime, or both in this order (default)",
     )
+    group = ap.add_mutually_exclusive_group()
+    group.add_argument("--compose", default=DEFAULT_COMPOSE, metavar="SPEC",
+                       help=f"spiral-avoid-launch --compose of every run (default {DEFAULT_COMPOSE})")
+    group.add_argument("--compare-compose", default=None, metavar="SPEC",
+                       help="normal scheduling only: one process per node, then SPEC, in this one invocation")
+    ap.add_argument("--compose-executor", choices=("single", "multi"), default="single",
+                    help="executor of each composed group (spiral_avoid.nodes.container --executor; default single)")
     ap.add_argument("--json", action="store_true", help="also print the results as one JSON line")
     ap.add_argument("--keep-traces", action="store_true", help="keep the nodes' loop traces (path in the JSON)")
     args = ap.parse_args(argv)
@@ -566,17 +631,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not (duration > 0.0 and args.rate > 0.0):
         print("bench.graph: --duration and --rate must be > 0", file=sys.stderr)
         return 2
-    modes = {"both": (False, True), "normal": (False,), "realtime": (True,)}[args.scheduling]
+    try:
+        for spec in (args.compose, args.compare_compose):
+            if spec is not None:
+                parse_compose(spec)
+    except SpiralAvoidError as exc:
+        print(f"bench.graph: {exc}", file=sys.stderr)
+        return 2
+    runs = run_plan(args.scheduling, args.compose, args.compare_compose)
     results: list[dict[str, Any]] = []
     status = 0
-    for realtime in modes:
-        code, res = bench_once(realtime, duration, args.rate, args.seed, keep_traces=args.keep_traces)
+    for realtime, compose in runs:
+        code, res = bench_once(realtime, duration, args.rate, args.seed, keep_traces=args.keep_traces, compose=compose,
+                               executor=args.compose_executor)
         print_report(res, sys.stdout)
         sys.stdout.flush()
         results.append(res)
         status = status or code
         if code in (130, 143):  # interrupted (SIGINT / SIGTERM): no further runs
             break
+    if args.compare_compose is not None and len(results) == 2:
+        print_comparison(results[0], results[1], sys.stdout)
     if args.json:
         print(json.dumps(finite_or_none({"runs": results}), sort_keys=True, allow_nan=False))
     return status

@@ -1,0 +1,253 @@
+"""``container`` (``ros2 run spiral_avoid container``): several of the graph's nodes in one process.
+
+``python -m spiral_avoid.nodes.container --nodes feature_ingest,avoidance_decision [--executor
+single|multi] --ros-args ...``
+
+What an rclcpp component container is to C++ nodes: the named nodes are built in this one process
+and spun by one executor, and they still talk over rclpy topics (intra-process through the same
+DDS participant), so the topic contract, bags and tools see exactly what separate processes
+publish. Each node behaves as under :func:`~spiral_avoid.nodes.common.run_node`:
+
+* the ROS arguments are the same for every node, and rcl applies them per node name: a
+  ``--params-file`` section ``vpc_controller:`` (or ``/uav1/vpc_controller:``) reaches that node only,
+  ``-p key:=v`` every node, ``-p vpc_controller:key:=v`` only that one;
+* the start-up checks are :func:`run_node`'s (parameter files, the ROS arguments, each node's types,
+  ranges, unknown keys and cross-checks): a refusal is one ``[ERROR] <node>: ...`` line, exit status 2;
+* SIGINT / SIGTERM stop every node (each destroyed, its loop trace closed), exit status 0.
+
+Scheduling (``realtime_priority``): a process has one scheduling policy for all its threads, so the
+container runs at the *highest* priority any of its nodes asks for (each node's ``scheduling``
+diagnostic says what the process got).
+
+A callback that raises: the container is one failure domain, as an rclcpp component container is. The
+exception is logged with the name of the node whose callback raised (found in the traceback) and
+every node of the container stops, exit status 1: the launcher then reports each of them as died, and
+nothing keeps running silently without the node that failed (a node that merely went quiet would
+look alive to its peers' heartbeat watch for a while).
+
+Executors: ``single`` (default: rclpy's ``SingleThreadedExecutor``) or ``multi``
+(``MultiThreadedExecutor``, 2 threads). rclpy's ``rclpy.experimental.EventsExecutor`` was tried and is
+not offered: with the pinned rclpy (Jazzy wheels) and these four avoidance nodes it served the first
+timer tick, then spun at ~80 % of a core serving nothing and ignored SIGTERM and SIGINT (SIGKILL
+needed). ``python -m spiral_avoid.bench.graph --compare-compose`` measures the rest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import importlib
+import sys
+import traceback
+import types
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import rclpy
+import rclpy.utilities
+from rclpy.executors import (
+    Executor,
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
+from rclpy.node import Node
+from rclpy.utilities import try_shutdown
+
+from spiral_avoid.nodes import realtime
+from spiral_avoid.nodes.common import (
+    NODE_SWITCH_INTERVAL_S,
+    ROS_ARGS,
+    SHUTDOWN_AFTER_SIGNAL_S,
+    START_ERRORS,
+    NodeConfigError,
+    _refuse,
+    _stderr_kept_unless_failed,
+    check_overrides,
+    check_params_file,
+    ros_args_error,
+    ros_params_files,
+    schedule_node,
+    shutdown_follows,
+)
+
+CONTAINER_NAME = "spiral_avoid_container"
+"""What the container's own messages are signed with (it is no node)."""
+NODE_CLASSES: dict[str, tuple[str, str]] = {
+    "quadrotor_sim": ("spiral_avoid.nodes.quadrotor_sim", "QuadrotorSimNode"),
+    "mavlink_bridge": ("spiral_avoid.nodes.mavlink_bridge", "MavlinkBridgeNode"),
+    "feature_ingest": ("spiral_avoid.nodes.feature_ingest", "FeatureIngestNode"),
+    "avoidance_decision": ("spiral_avoid.nodes.avoidance_decision", "AvoidanceDecisionNode"),
+    "vpc_controller": ("spiral_avoid.nodes.vpc_controller", "VPCControllerNode"),
+    "resolution_supervisor": ("spiral_avoid.nodes.resolution_supervisor", "ResolutionSupervisorNode"),
+}
+"""Every node the container can host: name -> (module, class); imported only when asked for."""
+EXECUTORS = ("single", "multi")
+CALLBACK_FAILED_EXIT = 1
+
+
+class ContainerArgumentError(NodeConfigError):
+    """A container argument (before ``--ros-args``) is refused."""
+
+
+def parse_nodes(spec: str) -> list[str]:
+    """``a,b,c`` -> the node names, validated (known, each once, at least one); raises ContainerArgumentError."""
+    names = [n.strip() for n in spec.split(",")]
+    if not spec.strip() or any(not n for n in names):
+        raise ContainerArgumentError(f"--nodes {spec!r}: give node names separated by ',' (e.g. feature_ingest,"
+                                     "avoidance_decision)")
+    unknown = [n for n in names if n not in NODE_CLASSES]
+    if unknown:
+        raise ContainerArgumentError(f"--nodes: unknown node {unknown[0]!r} (known: {', '.join(NODE_CLASSES)})")
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ContainerArgumentError(f"--nodes: node {repeated[0]!r} given more than once")
+    return names
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> Any:  # type: ignore[override]
+        raise ContainerArgumentError(message)
+
+
+def parse_args(argv: Sequence[str]) -> tuple[list[str], str, list[str]]:
+    """(node names, executor kind, the ROS arguments for rclpy.init) from the full ``argv`` (program first)."""
+    args = list(argv)
+    ros_at = args.index(ROS_ARGS) if ROS_ARGS in args else len(args)
+    ap = _Parser(prog="container", add_help=False)
+    ap.add_argument("--nodes", required=True)
+    ap.add_argument("--executor", choices=EXECUTORS, default="single")
+    ns = ap.parse_args(args[1:ros_at])
+    return parse_nodes(ns.nodes), str(ns.executor), [args[0] if args else CONTAINER_NAME, *args[ros_at:]]
+
+
+def node_factory(name: str) -> Callable[[], Node]:
+    """The class of node ``name`` (its module imported now)."""
+    module, cls = NODE_CLASSES[name]
+    return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
+
+
+def make_executor(kind: str) -> Executor:
+    if kind == "multi":
+        return MultiThreadedExecutor(num_threads=2)
+    return SingleThreadedExecutor()
+
+
+def raising_node(tb: types.TracebackType | None, nodes: Sequence[Node]) -> str:
+    """The name of the node whose method is deepest in traceback ``tb`` ("unknown" when none is)."""
+    found = "unknown"
+    ids = {id(n): n for n in nodes}
+    while tb is not None:
+        owner = tb.tb_frame.f_locals.get("self")
+        if id(owner) in ids:
+            found = str(ids[id(owner)].get_name())
+        tb = tb.tb_next
+    return found
+
+
+def apply_group_priority(nodes: Sequence[Node]) -> None:
+    """Run the process at its nodes' highest ``realtime_priority`` (each node applied its own in turn, so
+    the process holds the last non-zero one) and tell every node's diagnostics what it got."""
+    priorities = [int(n.get_parameter(realtime.PARAM).value) for n in nodes if n.has_parameter(realtime.PARAM)]
+    top = max(priorities, default=0)
+    if top == 0:
+        return
+    result = realtime.apply_realtime_priority(top)
+    for n in nodes:
+        health = getattr(n, "health", None)
+        if health is not None and hasattr(health, "info"):
+            health.info(scheduling=result.describe())
+    if not result.ok:
+        nodes[0].get_logger().warning(f"scheduling: {result.describe()}")
+
+
+def build_node(name: str, built: list[Node]) -> None:
+    """Build node ``name`` (appended to ``built`` at once, so a later failure destroys it too) with
+    run_node's checks; raises one of :data:`START_ERRORS`."""
+    node = node_factory(name)()
+    built.append(node)
+    check_overrides(node)
+    schedule_node(node)
+
+
+def spin(executor: Executor, nodes: Sequence[Node]) -> int:
+    """Spin until shutdown; 0 on a requested stop, :data:`CALLBACK_FAILED_EXIT` when a callback raised."""
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    except Exception as exc:
+        # As in run_node: a signal landing in rclpy's message conversion surfaces as a RuntimeError
+        # shortly before the context shuts down; that is the requested stop.
+        if shutdown_follows(SHUTDOWN_AFTER_SIGNAL_S, nodes[0].context if nodes else None):
+            return 0
+        who = raising_node(exc.__traceback__, nodes)
+        text = "".join(traceback.format_exception(exc))
+        print(f"[ERROR] {CONTAINER_NAME}: a callback of node {who} raised {type(exc).__name__}: {exc}; "
+              f"stopping every node of this container ({', '.join(n.get_name() for n in nodes)})\n{text}",
+              file=sys.stderr, flush=True)
+        return CALLBACK_FAILED_EXIT
+    return 0
+
+
+def destroy(nodes: Sequence[Node]) -> None:
+    for node in reversed(nodes):
+        loop = getattr(getattr(node, "health", None), "loop", None)
+        node.destroy_node()  # stops the node's own threads first (the sim's loop ticks until then)
+        if loop is not None:
+            loop.close()
+
+
+def run_container(argv: Sequence[str] | None = None) -> int:
+    """:func:`~spiral_avoid.nodes.common.run_node` for several nodes: check, init once, build each, spin
+    them in one executor, stop them all (see the module doc for the exit statuses)."""
+    if sys.getswitchinterval() > NODE_SWITCH_INTERVAL_S:
+        sys.setswitchinterval(NODE_SWITCH_INTERVAL_S)
+    args = list(argv if argv is not None else sys.argv)
+    try:
+        names, kind, ros = parse_args(args)
+        for path in ros_params_files(ros):
+            check_params_file(path)
+    except NodeConfigError as exc:
+        return _refuse(CONTAINER_NAME, str(exc))
+    try:
+        with _stderr_kept_unless_failed():
+            rclpy.init(args=ros)
+    except Exception as exc:  # RCLError / UnknownROSArgsError
+        try_shutdown()
+        return _refuse(CONTAINER_NAME, ros_args_error(exc))
+    nodes: list[Node] = []
+    building = names[0]
+    try:
+        try:
+            for building in names:
+                build_node(building, nodes)
+            apply_group_priority(nodes)
+        except START_ERRORS as exc:
+            return _refuse(building, str(exc))
+        except (KeyboardInterrupt, ExternalShutdownException):
+            return 0
+        except Exception:
+            if not rclpy.utilities.ok():  # interrupted while a node was being built
+                return 0
+            raise
+        gc.collect()
+        gc.freeze()  # see run_node: the collector then walks only what the callbacks allocate
+        executor = make_executor(kind)
+        for node in nodes:
+            executor.add_node(node)
+        return spin(executor, nodes)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        destroy(nodes)
+        try_shutdown()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ros2 run spiral_avoid container --nodes a,b [--executor single|multi] [--ros-args ...]``."""
+    return run_container(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
