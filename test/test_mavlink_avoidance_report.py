@@ -73,7 +73,7 @@ def test_a_flapping_mode_cannot_flood_the_link() -> None:
         t = k * 0.025
         rep.on_mode("avoiding" if k % 2 else "regular", t)
         reports += rep.due(t)
-    assert rep.ignored_transitions >= 150  # 20 of the 400 flips are reported (one per MIN_TRANSITION_S)
+    assert rep.avoidances <= 11 and rep.ignored_transitions >= 15  # one change per MIN_TRANSITION_S at most
     assert len(reports) <= 10 / COLLISION_PERIOD_S * 4 + 4
 
 
@@ -117,3 +117,26 @@ def test_companion_reports_reach_the_ground_station_with_their_own_ids() -> None
         server.close()
         client.close()
         gcs.close()
+
+
+def test_a_change_within_the_minimum_interval_is_held_not_lost() -> None:
+    """The mode is published on change only: a resolution 0.3 s after the avoidance began must still be
+    reported (once the interval has passed), or the ground station would show the threat forever."""
+    rep = AvoidanceReporter()
+    rep.on_mode("avoiding", 10.0)
+    rep.on_mode("resolved", 10.3)
+    reports = run(rep, 10.0, 13.0)
+    closing = [(t, r) for t, r in reports if isinstance(r, CollisionReport) and r.threat_level == NONE_LEVEL]
+    assert len(closing) == 1 and closing[0][0] == pytest.approx(10.5, abs=0.03)
+    assert not rep.avoiding and rep.ignored_transitions == 1
+    assert [r for t, r in reports if t > 10.6] == []  # no HIGH report after the closing one
+    # the other way round: a new avoidance right after a resolution is reported, with the next id
+    rep.on_mode("avoiding", 13.0)
+    later = run(rep, 13.0, 14.0)
+    assert next(r for _, r in later if isinstance(r, CollisionReport)) == CollisionReport(2, CLIMB_OR_DESCEND, HIGH)
+    # a change undone within the interval is never reported
+    rep2 = AvoidanceReporter()
+    rep2.on_mode("avoiding", 0.0)
+    rep2.on_mode("resolved", 0.1)
+    rep2.on_mode("avoiding", 0.2)
+    assert all(not (isinstance(r, CollisionReport) and r.threat_level == NONE_LEVEL) for _, r in run(rep2, 0.0, 2.0))

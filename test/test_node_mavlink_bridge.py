@@ -240,21 +240,30 @@ def test_setpoint_on_the_wire_decodes_to_the_command_and_stale_ones_are_never_se
 
 def test_every_setpoint_carries_the_velocity_hold_attitude(rig: Rig) -> None:
     """Stock PX4 flies an attitude setpoint: roll and pitch are the velocity loop's, run by the bridge on
-    the telemetry. Outside OFFBOARD it restarts from the attitude flown, so with a vehicle frozen in one
-    state every setpoint carries one step of the loop from that attitude."""
+    the telemetry. Outside OFFBOARD the loop restarts from the attitude flown, so the setpoints carry
+    exactly that attitude (the hand-over is bumpless); in OFFBOARD it acts on the speed error of this
+    frozen vehicle, as the core loop fed the same telemetry does."""
     r = rig
     assert r.advance(2.0, until=lambda: len(r.autopilot.snapshot()) >= 10)  # the link is up
     r.publish_setpoint(r.h.sim_time, 6.3, 0.1)
     assert r.h.spin_until(lambda: bool(sent(r, 6.3, 0.1)), 2.0)
-    hold = VelocityHold(VelocityHoldConfig.from_params(load_params()["quadrotor_sim"]))
-    hold.engage(VEL[0], VEL[1], YAW, ROLL, PITCH)
-    want = hold.command(VEL[0], VEL[1], YAW, r.bridge.period_s)
     with r.autopilot._rec_lock:
-        flown = [a for a in r.autopilot.attitudes if a is not None]
-    assert flown and len(flown) == len(r.autopilot.attitudes)
-    for roll, pitch in flown[-5:]:
-        assert (roll, pitch) == (pytest.approx(want[0], abs=1e-5), pytest.approx(want[1], abs=1e-5))
-    assert abs(want[0] - ROLL) + abs(want[1] - PITCH) > 1e-3  # the loop acts: the speed is off v
+        before = list(r.autopilot.attitudes)
+    assert before and all(a is not None for a in before)
+    for roll, pitch in before[-5:]:
+        assert (roll, pitch) == (pytest.approx(ROLL, abs=1e-6), pytest.approx(PITCH, abs=1e-6))
+    r.engage(each_step=r.supervisor)
+    r.advance(1.0, each_step=r.supervisor)
+    with r.autopilot._rec_lock:
+        after = [a for a in r.autopilot.attitudes[len(before):] if a is not None]
+    cfg = VelocityHoldConfig.from_params(load_params()["quadrotor_sim"])
+    hold = VelocityHold(cfg)
+    hold.engage(VEL[0], VEL[1], YAW, ROLL, PITCH)
+    direction = hold.command(VEL[0], VEL[1], YAW, 1.0)  # where a second of the loop takes it
+    roll, pitch = after[-1]
+    assert abs(roll - ROLL) + abs(pitch - PITCH) > 1e-3  # the loop acts: the speed is off v
+    assert (roll - ROLL) * (direction[0] - ROLL) > 0 and (pitch - PITCH) * (direction[1] - PITCH) > 0
+    assert max(abs(roll), abs(pitch)) <= cfg.max_tilt_rad + 1e-6
 
 
 def rotation_zyx(roll: float, pitch: float, yaw: float) -> np.ndarray:

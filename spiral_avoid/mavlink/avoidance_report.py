@@ -12,8 +12,10 @@ danger/convergent", sent in MAVLink 2 chunks past 50 characters) once the decisi
 ("Avoiding traffic" after :data:`DECISION_WAIT_S` without it), INFO "Traffic avoided, regular
 flight" at resolution.
 
-Mode or decision messages faster than one transition per :data:`MIN_TRANSITION_S` are ignored (a
-flapping or hostile publisher cannot flood the link with reports); the counters say how many.
+Mode changes closer than :data:`MIN_TRANSITION_S` to the last one reported are held until that time
+has passed, then the mode of that moment is reported (a flapping or hostile publisher cannot flood
+the link, and the final state always goes out); ``ignored_transitions`` counts the changes held.
+Reports that find no link are kept and sent first once there is one (:meth:`AvoidanceReporter.retry`).
 """
 
 from __future__ import annotations
@@ -68,6 +70,8 @@ class AvoidanceReporter:
     _next_collision: float = 1e300
     _announced: bool = True
     _pending: list[Report] = field(default_factory=list)
+    _wanted: bool | None = None
+    _held: bool = False
 
     def on_decision(self, colatitude_branch: str, azimuth_branch: str) -> None:
         """The decision's branches (e.g. ``above/convergent``, ``danger/convergent``), as
@@ -75,12 +79,23 @@ class AvoidanceReporter:
         self.branches = f"{colatitude_branch} | {azimuth_branch}"
 
     def on_mode(self, mode: str, now: float) -> None:
-        avoiding = mode == AVOIDING
-        if avoiding == self.avoiding:
+        """The supervisor's mode (published on change only, latched). A change within
+        :data:`MIN_TRANSITION_S` of the last one reported is held, not dropped: :meth:`due` reports it
+        once that time has passed, so the last state always goes out (a held change that is undone
+        before then is never reported)."""
+        self._wanted = mode == AVOIDING
+        self._apply(now)
+
+    def _apply(self, now: float) -> None:
+        avoiding = self._wanted
+        if avoiding is None or avoiding == self.avoiding:
             return
         if now - self._since < MIN_TRANSITION_S:
-            self.ignored_transitions += 1
+            if not self._held:
+                self._held = True
+                self.ignored_transitions += 1
             return
+        self._held = False
         self.avoiding, self._since = avoiding, now
         if avoiding:
             self.avoidances += 1
@@ -94,8 +109,13 @@ class AvoidanceReporter:
                                                  MAV_COLLISION_THREAT_LEVEL_NONE))
             self._pending.append(TextReport(MAV_SEVERITY_INFO, "Traffic avoided, regular flight"))
 
+    def retry(self, reports: list[Report]) -> None:
+        """Reports that could not be sent (no link): they go out first with the next :meth:`due`."""
+        self._pending[:0] = reports
+
     def due(self, now: float) -> list[Report]:
         """The reports to send now (call at the control rate)."""
+        self._apply(now)
         out, self._pending = self._pending, []
         if self.avoiding:
             if not self._announced and (self.branches is not None or now - self._since >= DECISION_WAIT_S):

@@ -147,7 +147,7 @@ from spiral_avoid.core.local_params import (
 from spiral_avoid.core.params import COMMON, load_params
 from spiral_avoid.core.supervisor import RegularController, SupervisorConfig
 from spiral_avoid.core.velocity_hold import VELOCITY_HOLD_KEYS, VelocityHold, VelocityHoldConfig
-from spiral_avoid.mavlink.avoidance_report import AvoidanceReporter, CollisionReport
+from spiral_avoid.mavlink.avoidance_report import AvoidanceReporter, CollisionReport, TextReport
 from spiral_avoid.mavlink.client import (
     ClientUpdate,
     HandshakeState,
@@ -540,7 +540,7 @@ class MavlinkBridgeNode(Node):
         vn, ve, yaw = float(pos.vx), float(pos.vy), float(att.yaw)
         if self.client.mode != "OFFBOARD" or not hold.engaged:
             hold.engage(vn, ve, yaw, float(att.roll), float(att.pitch))
-            self.last_hold_t = now - self.period_s
+            self.last_hold_t = now  # dt 0: this command is exactly the attitude flown
         dt = min(max(now - self.last_hold_t, 0.0), 3.0 * self.period_s)
         self.last_hold_t = now
         roll, pitch = hold.command(vn, ve, yaw, dt)
@@ -587,15 +587,22 @@ class MavlinkBridgeNode(Node):
             self.reporter.on_mode(str(msg.data), now_s(self))
 
     def _send_reports(self, now: float) -> None:
-        for report in self.reporter.due(now):
+        reports = self.reporter.due(now)
+        for i, report in enumerate(reports):
             if isinstance(report, CollisionReport):
                 result = self.client.send_collision(
                     threat_id=report.threat_id, action=report.action, threat_level=report.threat_level
                 )
-                self.health.count("collision_reports" if result is SendResult.SENT else "collision_reports_unsent")
+                kind = "collision_reports"
             else:
                 result = self.client.send_statustext(report.severity, report.text)
-                self.health.count("status_reports" if result is SendResult.SENT else "status_reports_unsent")
+                kind = "status_reports"
+            if result is SendResult.NO_LINK:  # kept, in order, for when the link is back
+                self.health.count(f"{kind}_held", len(reports) - i)
+                self.reporter.retry(reports[i:])
+                return
+            self.health.count(kind if result is SendResult.SENT else f"{kind}_unsent")
+            if isinstance(report, TextReport):
                 logger(self).info(f"reported to the autopilot: {report.text}")
 
     # --- the control-rate tick -----------------------------------------------------------------------
