@@ -63,6 +63,13 @@ def _clamp(x: float, lim: float) -> float:
     return lim if x > lim else (-lim if x < -lim else x)
 
 
+def heading_errors(v_ref: float, vn: float, ve: float, yaw: float) -> tuple[float, float]:
+    """``(e_u, e_w)`` m/s: forward speed error ``v_ref - u`` and side slip ``-w`` of the NED velocity
+    ``(vn, ve)`` in the heading frame of ``yaw`` (rad). The plant's substep loop inlines the same."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return v_ref - (c * vn + s * ve), s * vn - c * ve
+
+
 def bumpless_integrators(
     errors: tuple[float, float], attitude: tuple[float, float], *, g: float, kp: float, ki: float, limit: float
 ) -> tuple[float, float]:
@@ -88,17 +95,13 @@ class VelocityHold:
         self._iw = 0.0
         self.engaged = False
 
-    def _errors(self, vn: float, ve: float, yaw: float) -> tuple[float, float]:
-        c, s = math.cos(yaw), math.sin(yaw)
-        return self.cfg.forward_speed_mps - (c * vn + s * ve), s * vn - c * ve
-
     def engage(self, vn: float, ve: float, yaw: float, roll: float, pitch: float) -> None:
         """Start from the attitude flown now (bumpless): the next output with the same state is it."""
         _check("engage", vn, ve, yaw, roll, pitch)
         cfg = self.cfg
         tilt = cfg.max_tilt_rad
         self._iu, self._iw = bumpless_integrators(
-            self._errors(vn, ve, yaw), (_clamp(roll, tilt), _clamp(pitch, tilt)),
+            heading_errors(self.cfg.forward_speed_mps, vn, ve, yaw), (_clamp(roll, tilt), _clamp(pitch, tilt)),
             g=cfg.gravity_mps2, kp=cfg.velocity_kp_per_s, ki=cfg.velocity_ki_per_s2, limit=self._int_limit,
         )
         self.engaged = True
@@ -112,7 +115,7 @@ class VelocityHold:
             raise InvalidInputError(f"velocity hold: negative dt {dt!r}")
         cfg = self.cfg
         g, kp, ki, tilt = cfg.gravity_mps2, cfg.velocity_kp_per_s, cfg.velocity_ki_per_s2, cfg.max_tilt_rad
-        eu, ew = self._errors(vn, ve, yaw)
+        eu, ew = heading_errors(self.cfg.forward_speed_mps, vn, ve, yaw)
         self._iu = _clamp(self._iu + dt * eu, self._int_limit)
         self._iw = _clamp(self._iw + dt * ew, self._int_limit)
         self.engaged = True

@@ -45,7 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
-from spiral_avoid.core.velocity_hold import bumpless_integrators
+from spiral_avoid.core.velocity_hold import bumpless_integrators, heading_errors
 
 Vec3 = NDArray[np.float64]
 
@@ -339,8 +339,7 @@ class QuadrotorPlant:
         """Hand the attitude back to the plant's own velocity loop without a bump: its integrators
         are set so that its next command is the attitude flown now (after external attitude steps)."""
         cfg = self.cfg
-        c, s = math.cos(self._psi), math.sin(self._psi)
-        errors = (cfg.forward_speed_mps - (c * self._vn + s * self._ve), s * self._vn - c * self._ve)
+        errors = heading_errors(cfg.forward_speed_mps, self._vn, self._ve, self._psi)
         self._iu, self._iw = bumpless_integrators(
             errors, (self._phi, self._theta), g=cfg.gravity_mps2, kp=cfg.velocity_kp_per_s,
             ki=cfg.velocity_ki_per_s2, limit=self._int_limit,
