@@ -356,7 +356,7 @@ def _node_name(factory: Callable[[], Node]) -> str:
     return str(getattr(module, "NODE_NAME", getattr(factory, "__name__", "node")))
 
 
-def _refuse(name: str, reason: str) -> int:
+def refuse(name: str, reason: str) -> int:
     """One line on stderr, exit status 2."""
     text = " ".join(reason.split())
     print(f"[ERROR] {text if text.startswith(name) else f'{name}: {text}'}", file=sys.stderr)
@@ -367,6 +367,26 @@ START_ERRORS = (NodeConfigError, SpiralAvoidError, ParameterException, NameValid
 """Exceptions out of building a node that mean "bad configuration" (one line, exit 2), not a crash."""
 
 
+def init_ros(name: str, args: list[str]) -> int | None:
+    """The start every node executable shares: the interpreter's switch interval, each ``--params-file``
+    checked, ``rclpy.init``. None when rclpy is up; else the exit status 2, with one line naming ``name``
+    and the reason on stderr (rcl's own lines are kept back)."""
+    if sys.getswitchinterval() > NODE_SWITCH_INTERVAL_S:
+        sys.setswitchinterval(NODE_SWITCH_INTERVAL_S)
+    try:
+        for path in ros_params_files(args):
+            check_params_file(path)
+    except NodeConfigError as exc:
+        return refuse(name, str(exc))
+    try:
+        with _stderr_kept_unless_failed():  # rcl logs its own lines before it raises: only ours is shown
+            rclpy.init(args=args)
+    except Exception as exc:  # RCLError / UnknownROSArgsError: rcl refused the ROS arguments
+        try_shutdown()
+        return refuse(name, ros_args_error(exc))
+    return None
+
+
 def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: list[str] | None = None) -> int:
     """Jazzy-style ``main``: check the arguments, init, build, spin, clean shutdown on Ctrl-C or external
     shutdown.
@@ -374,21 +394,11 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
     Returns 0 on a clean stop and 2, with one line on stderr, when the arguments or parameters are
     refused (see the module doc) before the node spins.
     """
-    if sys.getswitchinterval() > NODE_SWITCH_INTERVAL_S:
-        sys.setswitchinterval(NODE_SWITCH_INTERVAL_S)
     args = list(argv if argv is not None else sys.argv)
     name = _node_name(factory)
-    try:
-        for path in ros_params_files(args):
-            check_params_file(path)
-    except NodeConfigError as exc:
-        return _refuse(name, str(exc))
-    try:
-        with _stderr_kept_unless_failed():  # rcl logs its own lines before it raises: only ours is shown
-            rclpy.init(args=args)
-    except Exception as exc:  # RCLError / UnknownROSArgsError: rcl refused the ROS arguments
-        try_shutdown()
-        return _refuse(name, ros_args_error(exc))
+    refused = init_ros(name, args)
+    if refused is not None:
+        return refused
     node: Node | None = None
     try:
         try:
@@ -396,7 +406,7 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
             check_overrides(node)
             schedule_node(node)
         except START_ERRORS as exc:
-            return _refuse(name, str(exc))
+            return refuse(name, str(exc))
         except Exception:
             if not rclpy.utilities.ok():  # interrupted while the node was being built
                 return 0

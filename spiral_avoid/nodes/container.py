@@ -56,17 +56,13 @@ from rclpy.utilities import try_shutdown
 
 from spiral_avoid.nodes import realtime
 from spiral_avoid.nodes.common import (
-    NODE_SWITCH_INTERVAL_S,
     ROS_ARGS,
     SHUTDOWN_AFTER_SIGNAL_S,
     START_ERRORS,
     NodeConfigError,
-    _refuse,
-    _stderr_kept_unless_failed,
     check_overrides,
-    check_params_file,
-    ros_args_error,
-    ros_params_files,
+    init_ros,
+    refuse,
     schedule_node,
     shutdown_follows,
 )
@@ -201,21 +197,14 @@ def destroy(nodes: Sequence[Node]) -> None:
 def run_container(argv: Sequence[str] | None = None) -> int:
     """:func:`~spiral_avoid.nodes.common.run_node` for several nodes: check, init once, build each, spin
     them in one executor, stop them all (see the module doc for the exit statuses)."""
-    if sys.getswitchinterval() > NODE_SWITCH_INTERVAL_S:
-        sys.setswitchinterval(NODE_SWITCH_INTERVAL_S)
     args = list(argv if argv is not None else sys.argv)
     try:
         names, kind, ros = parse_args(args)
-        for path in ros_params_files(ros):
-            check_params_file(path)
     except NodeConfigError as exc:
-        return _refuse(CONTAINER_NAME, str(exc))
-    try:
-        with _stderr_kept_unless_failed():
-            rclpy.init(args=ros)
-    except Exception as exc:  # RCLError / UnknownROSArgsError
-        try_shutdown()
-        return _refuse(CONTAINER_NAME, ros_args_error(exc))
+        return refuse(CONTAINER_NAME, str(exc))
+    refused = init_ros(CONTAINER_NAME, ros)
+    if refused is not None:
+        return refused
     nodes: list[Node] = []
     building = names[0]
     try:
@@ -224,7 +213,7 @@ def run_container(argv: Sequence[str] | None = None) -> int:
                 build_node(building, nodes)
             apply_group_priority(nodes)
         except START_ERRORS as exc:
-            return _refuse(building, str(exc))
+            return refuse(building, str(exc))
         except (KeyboardInterrupt, ExternalShutdownException):
             return 0
         except Exception:
