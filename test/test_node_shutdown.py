@@ -1,8 +1,10 @@
-"""``run_node``'s stop: a signal's stop is a clean exit (0) even when rclpy raises on the way; a crash is not.
+"""``run_node``'s stop: a signal's stop is a clean exit (0) at a clean point; a crash is not.
 
-rclpy shuts the context down from its own signal thread, a moment after the signal. A SIGINT that lands
-while the executor converts a message it takes comes out of ``spin`` as a pybind11 ``RuntimeError``
-before that shutdown, which a loaded machine makes likely. Each case runs a real node in a child process.
+A stop signal only records the request (``StopSignals``); rclpy shuts the context down from its own
+signal thread a moment later, so no ``KeyboardInterrupt`` lands half-way through a callback, an rclpy
+``Task`` or a message conversion. A second signal still breaks a stuck stop. If rclpy raises out of
+``spin`` shortly before its shutdown (the pybind11 ``RuntimeError`` of a conversion), that is the stop
+too. Each case runs a real node in a child process.
 """
 
 from __future__ import annotations
@@ -40,13 +42,20 @@ CHILD = textwrap.dedent("""
             if MODE == "late_shutdown":  # rclpy's signal thread shuts down 0.3 s after the raise
                 threading.Timer(0.3, rclpy.shutdown).start()
                 raise RuntimeError(PYBIND)
-            # "sigint": the signal lands inside the (here simulated) message conversion
-            try:
+            if MODE == "sigint":  # the callback runs to its end after the signal: nothing is cut short
                 os.kill(os.getpid(), signal.SIGINT)
-                time.sleep(2.0)
-            except KeyboardInterrupt:
-                raise RuntimeError(PYBIND) from None
-            raise AssertionError("SIGINT never arrived")
+                end = time.monotonic() + 0.3
+                while time.monotonic() < end:
+                    [object() for _ in range(1000)]
+                print("callback finished", flush=True)
+                return
+            if MODE == "stuck":  # a stop that hangs: the second signal breaks it
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.2)
+                os.kill(os.getpid(), signal.SIGINT)
+                while True:
+                    time.sleep(0.05)
+            raise AssertionError(MODE)
 
     sys.exit(run_node(Faulty, argv=[]))
 """)
@@ -58,11 +67,16 @@ def run_child(mode: str) -> subprocess.CompletedProcess[str]:
                           timeout=30)
 
 
-@pytest.mark.parametrize("mode", ["sigint", "late_shutdown"])
-def test_a_signal_that_makes_rclpy_raise_is_still_a_clean_stop(mode: str) -> None:
+@pytest.mark.parametrize("mode", ["sigint", "stuck", "late_shutdown"])
+def test_a_signal_is_a_clean_stop(mode: str) -> None:
     r = run_child(mode)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr, r.stderr
+
+
+def test_the_callback_the_signal_lands_in_runs_to_its_end() -> None:
+    r = run_child("sigint")
+    assert r.stdout.count("callback finished") == 1, r.stdout + r.stderr
 
 
 def test_an_exception_without_a_shutdown_is_a_crash() -> None:

@@ -282,7 +282,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rclpy.parameter import Parameter
     from rclpy.utilities import ok, try_shutdown
 
-    from spiral_avoid.nodes.common import SHUTDOWN_AFTER_SIGNAL_S, shutdown_follows
+    from spiral_avoid.nodes.common import SHUTDOWN_AFTER_SIGNAL_S, STOP, shutdown_follows
 
     try:
         writer = BagWriter(args.out, chunk_size=args.chunk_size, flush_period_s=args.flush_period,
@@ -290,6 +290,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BagWriteError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    STOP.install()  # before rclpy.init: a signal then stops the loop at a clean point (see StopSignals)
     rclpy.init(args=["recorder", *ros_args])
     node: Any = None
     status = 0

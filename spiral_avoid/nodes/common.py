@@ -29,8 +29,10 @@ import gc
 import math
 import os
 import re
+import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
@@ -228,6 +230,45 @@ SHUTDOWN_AFTER_SIGNAL_S = 1.0
 the stop a signal asked for (rclpy shuts down from a thread of its own, after the signal)."""
 
 
+class StopSignals:
+    """SIGINT and SIGTERM as a request to stop, not an exception at whatever line runs.
+
+    Python's default SIGINT handler raises ``KeyboardInterrupt`` wherever the main thread happens to
+    be: half-way through an rclpy ``Task.__init__`` (whose ``__del__`` then prints a traceback), inside
+    a message conversion (a ``RuntimeError`` out of pybind11), or in a callback between a publish and
+    its bookkeeping. Installed *before* ``rclpy.init``, these handlers only record the signal; rclpy's
+    own handler, which chains to them, still shuts the context down from its signal thread, so
+    ``spin`` ends with ``ExternalShutdownException`` at a clean point. A second signal while the stop
+    is under way raises ``KeyboardInterrupt`` as before, so a stuck shutdown can still be broken.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.received: list[int] = []
+
+    def install(self) -> StopSignals:
+        """Take over SIGINT and SIGTERM in this (main) thread; a no-op elsewhere (signals belong to it)."""
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        self.received.append(signum)
+        if len(self.received) > 1:
+            raise KeyboardInterrupt
+
+    @property
+    def requested(self) -> bool:
+        """Whether a stop signal has arrived."""
+        return bool(self.received)
+
+
+STOP = StopSignals()
+"""The process's stop request (installed by :func:`init_ros` and the recorder)."""
+
+
 def shutdown_follows(within_s: float, context: rclpy.context.Context | None = None) -> bool:
     """Whether ``context`` (default: rclpy's default context) is, or within ``within_s`` seconds becomes, shut down."""
     deadline = time.monotonic() + within_s
@@ -369,7 +410,8 @@ START_ERRORS = (NodeConfigError, SpiralAvoidError, ParameterException, NameValid
 
 def init_ros(name: str, args: list[str]) -> int | None:
     """The start every node executable shares: the interpreter's switch interval, each ``--params-file``
-    checked, ``rclpy.init``. None when rclpy is up; else the exit status 2, with one line naming ``name``
+    checked, the stop signals (:class:`StopSignals`), ``rclpy.init``. None when rclpy is up; 0 when a stop
+    signal came first; else the exit status 2, with one line naming ``name``
     and the reason on stderr (rcl's own lines are kept back)."""
     if sys.getswitchinterval() > NODE_SWITCH_INTERVAL_S:
         sys.setswitchinterval(NODE_SWITCH_INTERVAL_S)
@@ -378,12 +420,16 @@ def init_ros(name: str, args: list[str]) -> int | None:
             check_params_file(path)
     except NodeConfigError as exc:
         return refuse(name, str(exc))
+    STOP.install()  # before rclpy.init, so that rclpy's handler chains to it (see StopSignals)
     try:
         with _stderr_kept_unless_failed():  # rcl logs its own lines before it raises: only ours is shown
             rclpy.init(args=args)
     except Exception as exc:  # RCLError / UnknownROSArgsError: rcl refused the ROS arguments
         try_shutdown()
         return refuse(name, ros_args_error(exc))
+    if STOP.requested:  # stopped before rclpy's handler was there to shut the context down
+        try_shutdown()
+        return 0
     return None
 
 
