@@ -85,7 +85,7 @@ class Rig:
         self.h.publish_velocity(t, z_dot=0.0)
         self.h.publish_attitude(t, yaw=PSI_KD)
         node = self.node
-        assert self.h.spin_until(lambda: (v := node.velocity_history.latest()) is not None and v[0] == pytest.approx(t)
+        assert self.h.spin_until(lambda: (v := node.velocity_history.latest()) is not None and v.t == pytest.approx(t)
                                  and (a := node.attitude_history.latest()) is not None and a.t == pytest.approx(t))
         if output:
             msg = joint_state(t, self.names, [*VPC_COMMAND, 0.5, *([PSI_KD] * 11)])

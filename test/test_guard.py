@@ -431,6 +431,7 @@ class PaperPipeline(AvoidancePipeline):
         self.supervisor = PaperSupervisor(
             SupervisorConfig.from_params(params["resolution_supervisor"], params["vpc_controller"]), dt=self.dt
         )
+        self.supervisor_stage.supervisor = self.supervisor  # type: ignore[assignment]
         self.guard = None
 
 

@@ -61,7 +61,7 @@ class Rig:
         assert self.h.spin_until(
             lambda: (
                 (v := node.velocity_history.latest()) is not None
-                and v[0] == pytest.approx(t)
+                and v.t == pytest.approx(t)
                 and (a := node.attitude_history.latest()) is not None
                 and a.t == pytest.approx(t)
             )

@@ -33,7 +33,7 @@ from spiral_avoid.bags.records import write_encounter_record
 from spiral_avoid.bags.writer import BagWriteError, BagWriter
 from spiral_avoid.core.pipeline import AvoidancePipeline, ControlRecord
 from spiral_avoid.core.rates import FeatureEstimate
-from spiral_avoid.core.supervisor import Mode, setpoint_source
+from spiral_avoid.core.supervisor import Mode
 from spiral_avoid.nodes import topics
 from spiral_avoid.sim.closed_loop import Camera, FlightLog, PlantLike, fly
 from spiral_avoid.sim.encounters import Encounter
@@ -174,9 +174,9 @@ class RecordingPipeline:
         if rec.mode is not self.mode:
             self.mode = rec.mode
             w.write_msg(topics.MODE.root_name, m.String(data=rec.mode.value), ns)
-        source = setpoint_source(rec.mode, rec.note, rec.fallback)
         w.write_msg(topics.SETPOINT.root_name,
-                    joint_state(t, topics.SETPOINT_NAMES, (rec.thrust_n, rec.yaw_rate_cmd_radps), frame_id=source), ns)
+                    joint_state(t, topics.SETPOINT_NAMES, (rec.thrust_n, rec.yaw_rate_cmd_radps), frame_id=rec.source),
+                    ns)
         if math.isfinite(rec.j_psi):
             w.write_msg(topics.J_PSI.root_name, m.Float64(data=float(rec.j_psi)), ns)
         return rec

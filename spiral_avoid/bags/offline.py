@@ -37,9 +37,10 @@ from spiral_avoid.core.image_cue import ImageCue
 from spiral_avoid.core.pipeline import AvoidancePipeline, ControlRecord
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.size_rate import SizeEstimate
+from spiral_avoid.core.stage_records import Attitude
 from spiral_avoid.core.supervisor import Mode
 from spiral_avoid.nodes import topics
-from spiral_avoid.nodes.messages import Attitude, parse_angular_size, parse_attitude, parse_velocity_ned
+from spiral_avoid.nodes.messages import parse_angular_size, parse_attitude, parse_velocity_ned
 from spiral_avoid.nodes.native_frames import to_native
 
 REQUIRED = (topics.CAMERA_BEARING, topics.ATTITUDE, topics.VELOCITY)

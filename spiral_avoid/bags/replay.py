@@ -77,7 +77,7 @@ from spiral_avoid.bags.writer import BagWriteError, BagWriter
 from spiral_avoid.core.errors import SpiralAvoidError
 from spiral_avoid.core.local_params import file_local_specs, node_local_keys
 from spiral_avoid.core.params import load_params, params_dir
-from spiral_avoid.core.supervisor import Mode, setpoint_source
+from spiral_avoid.core.supervisor import Mode
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.naming import status_name
 
@@ -321,9 +321,8 @@ def offline_outputs(res: ReplayResult) -> list[tuple[int, str, Any]]:
         if r.mode is not prev:
             out.append((ns, topics.MODE.root_name, String(data=r.mode.value)))
             prev = r.mode
-        source = setpoint_source(r.mode, r.note, r.fallback)
         out.append((ns, topics.SETPOINT.root_name,
-                    joint_state(r.t, topics.SETPOINT_NAMES, (r.thrust_n, r.yaw_rate_cmd_radps), frame_id=source)))
+                    joint_state(r.t, topics.SETPOINT_NAMES, (r.thrust_n, r.yaw_rate_cmd_radps), frame_id=r.source)))
         if math.isfinite(r.j_psi):
             out.append((ns, topics.J_PSI.root_name, Float64(data=float(r.j_psi))))
     return out

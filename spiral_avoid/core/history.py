@@ -27,6 +27,11 @@ DEFAULT_DEPTH = 8
 """Samples kept per input: 160 ms of 50 Hz telemetry, 0.8 s of 10 Hz features."""
 
 
+def age_ok(now: float, stamp: float, max_age_s: float, *, max_ahead_s: float = 0.0) -> bool:
+    """True when ``stamp`` lies in ``[now - max_age_s, now + max_ahead_s]`` (s): fresh enough to use at ``now``."""
+    return now - max_age_s <= stamp <= now + max_ahead_s
+
+
 class StampedHistory(Generic[T]):
     """The last ``depth`` samples of one input to arrive (every sample when ``depth`` is None), kept
     sorted by stamp; thread-safe.

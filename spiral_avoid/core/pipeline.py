@@ -1,7 +1,9 @@
 """The avoidance chain as one in-process object: ingest -> decision -> VPC -> supervisor.
 
 This is what the in-process demo, the Monte Carlo campaign and offline bag replay step; the ROS
-nodes run the same stages in separate processes. Camera frames arrive at the image rate through
+nodes run the same stages in separate processes: the VPC step is
+:class:`~spiral_avoid.core.vpc_stage.VPCStage`'s and the supervisor step
+:class:`~spiral_avoid.core.supervisor_stage.SupervisorStage`'s in both. Camera frames arrive at the image rate through
 :meth:`AvoidancePipeline.on_frame`; :meth:`AvoidancePipeline.control_step` runs at the control
 rate. First detection ``k_d`` is the first control step at which the feature-rate filter is
 ready: its decision rates are as certain as the paper's vs_sdot assumes (see
@@ -31,9 +33,12 @@ from spiral_avoid.core.guard import CollisionCourseMonitor, GuardConfig, GuardSt
 from spiral_avoid.core.image_cue import ImageCue, ImageCueConfig, check_cue, image_overtaking_cue
 from spiral_avoid.core.rates import FeatureEstimate, FeatureRateFilter, RateFilterConfig
 from spiral_avoid.core.size_rate import SizeEstimate, SizeFilterConfig, SizeRateFilter
-from spiral_avoid.core.supervisor import Mode, ResolutionSupervisor, SupervisorConfig
-from spiral_avoid.core.vpc import SphericalVPC, VPCResult
+from spiral_avoid.core.stage_records import Reference
+from spiral_avoid.core.supervisor import SOURCE_REGULAR, Mode, SupervisorConfig
+from spiral_avoid.core.supervisor_stage import SupervisorStage
+from spiral_avoid.core.vpc import SphericalVPC
 from spiral_avoid.core.vpc_model import VPCConfig
+from spiral_avoid.core.vpc_stage import VPCInput, VPCStage, VPCStep
 
 
 @dataclass(frozen=True)
@@ -52,6 +57,8 @@ class ControlRecord:
     solve_time_s: float
     fallback: bool
     note: str
+    source: str = SOURCE_REGULAR
+    """What flew: ``"vpc"`` | ``"regular"`` (:func:`~spiral_avoid.core.supervisor.setpoint_source`)."""
 
 
 @dataclass
@@ -94,13 +101,20 @@ class AvoidancePipeline:
         self.size_filter = SizeRateFilter(SizeFilterConfig.from_params(params["feature_ingest"]))
         self._last_size_t: float | None = None
         self.decision_cfg = DecisionConfig.from_params(params["avoidance_decision"])
-        self.vpc = vpc if vpc is not None else SphericalVPC(VPCConfig.from_params(params["vpc_controller"]))
+        vpc_cfg = VPCConfig.from_params(params["vpc_controller"])
+        self.vpc_stage = VPCStage(vpc_cfg, vpc=vpc)
+        self.vpc = self.vpc_stage.vpc
         self.vpc.reset()
-        self.supervisor = ResolutionSupervisor(
+        # In-process the VPC output of a step is stamped with the step's own time: no older one is flown.
+        self.supervisor_stage = SupervisorStage(
             SupervisorConfig.from_params(params["resolution_supervisor"], params["vpc_controller"]),
             dt=self.dt,
             guard=GuardConfig.from_params(params),
+            output_max_age_s=0.0,
         )
+        self.supervisor = self.supervisor_stage.supervisor
+        self.reference: Reference | None = None
+        """The reference of the decision in force (s*, stamped at its step, with psi at k_d)."""
         self._init_guard()
         self.decision: Decision | None = None
         self.overtaking: bool | Callable[[], bool] | None = False
@@ -273,9 +287,8 @@ class AvoidancePipeline:
             else:
                 if self._first_decision is None:
                     self._first_decision = self.decision
-                self.decision = new
+                self._set_decision(t, psi, new)  # the VPC stage starts the new spiral cold
                 sup.redecide(k, wrap(psi))
-                self.vpc.reset()
                 self.guard_events.append(
                     f"t={t:.3f} s: re-decision {sup.redecisions}: {state.reason}; {new.branch}"
                 )
@@ -299,41 +312,38 @@ class AvoidancePipeline:
         sup = self.supervisor
         psi_w = wrap(psi) if math.isfinite(psi) else None
         if self.avoidance and sup.k_d is None and est is not None and est.ready and math.isfinite(psi):
-            self.decision = self._decide(est, self._overtaking_at_kd(t, psi, omega, est))
+            self._set_decision(t, psi, self._decide(est, self._overtaking_at_kd(t, psi, omega, est)))
             sup.detect(k, wrap(psi))
         # --- guarded mode (open: beyond the paper): collision-course monitor, re-decisions -------
         gs = self._guard_step(k, t, psi, omega, est) if self.guard is not None else None
         # ------------------------------------------------------------------------------------------
-        res: VPCResult | None = None
-        if sup.mode is Mode.AVOIDING and self.decision is not None and est is not None:
-            x = np.array([z_dot, wrap(psi) if math.isfinite(psi) else psi, omega, est.sigma, est.gamma])
-            res = self.vpc.step(x, (self.decision.sigma_ref, self.decision.gamma_ref))
-            if res.fallback:
+        step: VPCStep | None = None
+        if sup.mode is Mode.AVOIDING and self.reference is not None and est is not None:
+            inp = VPCInput(t, self.reference, z_dot, psi, omega, est.sigma, est.gamma, est.ready)
+            step = self.vpc_stage.solve(inp)
+            self.supervisor_stage.add_output(step.output)
+            if step.result.fallback:
                 self.counters.vpc_fallbacks += 1
-        if res is not None:
-            out = sup.step(
-                k,
-                z_dot,
-                j_s=res.cost,
-                predicted_headings=res.predicted_states[:, 1],
-                vpc_u=(float(res.u[0]), float(res.u[1])),
-                vpc_ok=est is not None and est.ready and not res.fallback,
-                psi=psi_w,
-                guard_state=gs,
-            )
-        else:
-            out = sup.step(k, z_dot, psi=psi_w, guard_state=gs)
+        out = self.supervisor_stage.step(k, t, z_dot, psi_w, guard_state=gs)
+        res = step.result if step is not None else None
         return ControlRecord(
             k=k,
             t=t,
             mode=out.mode,
             thrust_n=out.thrust_n,
             yaw_rate_cmd_radps=out.yaw_rate_cmd_radps,
-            j_s=res.cost if res is not None else math.nan,
+            j_s=step.output.j_s if step is not None else math.nan,
             j_psi=out.j_psi,
             sigma=est.sigma if est is not None else math.nan,
             gamma=est.gamma if est is not None else math.nan,
             solve_time_s=res.stats.wall_time_s if res is not None else 0.0,
             fallback=res.fallback if res is not None else False,
             note=out.note or (res.reason if res is not None else ""),
+            source=out.source,
         )
+
+    def _set_decision(self, t: float, psi: float, decision: Decision) -> None:
+        """The decision in force and its reference s* (a new reference restarts the VPC cold)."""
+        self.decision = decision
+        self.reference = Reference(t, decision.sigma_ref, decision.gamma_ref, wrap(psi))
+        self.vpc_stage.set_reference(self.reference)

@@ -133,15 +133,19 @@ class RegularController:
         return thrust, omega
 
 
+OUT_OF_BOUNDS_NOTE = "controller command outside its bounds"
+"""How the note of a step whose VPC command lies outside the command bounds begins."""
+
 SOURCE_VPC = "vpc"
 SOURCE_REGULAR = "regular"
 
 
-def setpoint_source(mode: Mode, note: str = "", fallback: bool = False) -> str:
-    """What flies: :data:`SOURCE_VPC` only while avoiding on the VPC's own command (no supervisor
-    note, not a VPC fallback), else :data:`SOURCE_REGULAR`; the ``frame_id`` of ``setpoint/active``
-    in the graph, in replays and in bags written in-process."""
-    return SOURCE_VPC if mode is Mode.AVOIDING and not note and not fallback else SOURCE_REGULAR
+def setpoint_source(mode: Mode, note: str = "") -> str:
+    """What a step that was given the VPC's command flies: :data:`SOURCE_VPC` while avoiding with no
+    supervisor note, else :data:`SOURCE_REGULAR`; the ``frame_id`` of ``setpoint/active`` in the graph,
+    in replays and in bags written in-process (decided by
+    :class:`~spiral_avoid.core.supervisor_stage.SupervisorStage`)."""
+    return SOURCE_VPC if mode is Mode.AVOIDING and not note else SOURCE_REGULAR
 
 
 @dataclass(frozen=True)
@@ -313,7 +317,7 @@ class ResolutionSupervisor:
         if not self._within_bounds(vpc_u):
             return SupervisorOutput(
                 k, self.mode, jp, reg[0], reg[1], False,
-                f"controller command ({vpc_u[0]:.6g} N, {vpc_u[1]:.6g} rad/s) outside its bounds: regular control",
+                f"{OUT_OF_BOUNDS_NOTE} ({vpc_u[0]:.6g} N, {vpc_u[1]:.6g} rad/s): regular control",
             )
         self.min_j_psi = min(self.min_j_psi, jp)
         assert self.k_decision is not None

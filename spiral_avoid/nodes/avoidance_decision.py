@@ -59,13 +59,13 @@ from spiral_avoid.core.image_cue import ImageCue, ImageCueConfig, check_cue, ima
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.size_rate import SizeEstimate
+from spiral_avoid.core.stage_records import Attitude
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
 from spiral_avoid.nodes.health import InputSpec, NodeHealth, logger
 from spiral_avoid.nodes.input_gate import GatedCallbackGroup, gated_subscription
 from spiral_avoid.nodes.messages import (
     ATTITUDE_DEPTH,
-    Attitude,
     joint_state,
     parse_attitude,
     parse_features,

@@ -72,6 +72,7 @@ from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.params import load_params
 from spiral_avoid.core.rates import FeatureRateFilter, RateFilterConfig
 from spiral_avoid.core.size_rate import SizeEstimate, SizeFilterConfig, SizeRateFilter
+from spiral_avoid.core.stage_records import Attitude
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import declare_node_params, run_node, stamp_to_s
 from spiral_avoid.nodes.health import InputSpec, NodeHealth
@@ -79,7 +80,6 @@ from spiral_avoid.nodes.input_gate import GatedCallbackGroup, gated_subscription
 from spiral_avoid.nodes.input_history import take_pending
 from spiral_avoid.nodes.messages import (
     ATTITUDE_DEPTH,
-    Attitude,
     features_msg_from_estimate,
     parse_angular_size,
     parse_attitude,

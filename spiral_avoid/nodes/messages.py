@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
 
 from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import Imu, JointState
@@ -25,40 +24,28 @@ from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.geometry import euler_from_quaternion
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.size_rate import MIN_ANGULAR_SIZE_RAD, SizeEstimate
+from spiral_avoid.core.stage_records import Attitude, Reference, Velocity, VPCOutput
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import stamp_to_s
 from spiral_avoid.nodes.stamps import time_msg
-
-
-@dataclass(frozen=True)
-class Attitude:
-    """One attitude sample: stamp (s), ZYX Euler angles (rad) and body yaw rate (rad/s, FRD)."""
-
-    t: float
-    roll: float
-    pitch: float
-    yaw: float
-    yaw_rate: float
-
 
 ATTITUDE_DEPTH = 64
 """Attitude samples a node keeps to pair a frame with the one nearest its stamp (1.3 s of 50 Hz)."""
 
 
-def parse_velocity(msg: TwistStamped) -> tuple[float, float]:
-    """VELOCITY (TwistStamped, NED) -> ``(stamp s, z_dot m/s down positive)``; raises on NaN/inf."""
+def parse_velocity_ned(msg: TwistStamped) -> tuple[float, tuple[float, float, float]]:
+    """VELOCITY (TwistStamped, NED) -> ``(stamp s, (v_n, v_e, v_d) m/s)``; raises on NaN/inf."""
     v = msg.twist.linear
     values = (float(v.x), float(v.y), float(v.z))
     if not all(math.isfinite(c) for c in values):
         raise InvalidInputError(f"velocity has a non-finite component: {values!r}")
-    return stamp_to_s(msg.header.stamp), values[2]
+    return stamp_to_s(msg.header.stamp), values
 
 
-def parse_velocity_ned(msg: TwistStamped) -> tuple[float, tuple[float, float, float]]:
-    """VELOCITY (TwistStamped, NED) -> ``(stamp s, (v_n, v_e, v_d) m/s)``; raises on NaN/inf."""
-    t, _ = parse_velocity(msg)
-    v = msg.twist.linear
-    return t, (float(v.x), float(v.y), float(v.z))
+def parse_velocity(msg: TwistStamped) -> Velocity:
+    """VELOCITY (TwistStamped, NED) -> :class:`Velocity` (z_dot m/s, down positive); raises on NaN/inf."""
+    t, v = parse_velocity_ned(msg)
+    return Velocity(t, v[2])
 
 
 def parse_attitude(msg: Imu) -> Attitude:
@@ -225,16 +212,6 @@ def parse_angular_size(msg: JointState) -> tuple[float, float]:
     return stamp_to_s(msg.header.stamp), theta
 
 
-@dataclass(frozen=True)
-class Reference:
-    """REFERENCE: stamp = time of k_d (s), reference features and heading at k_d (rad)."""
-
-    t: float
-    sigma_ref: float
-    gamma_ref: float
-    psi_kd: float
-
-
 def parse_reference(msg: JointState) -> Reference:
     """REFERENCE -> :class:`Reference`; raises :class:`InvalidInputError` when malformed or non-finite."""
     _check_names(msg, topics.REFERENCE_NAMES, "reference")
@@ -251,16 +228,12 @@ def vpc_output_names(horizon: int) -> list[str]:
     return [*topics.VPC_OUTPUT_FIXED, *(f"psi_{i}" for i in range(horizon + 1))]
 
 
-@dataclass(frozen=True)
-class VPCOutput:
-    """VPC_OUTPUT: stamp (s), u* = (thrust N, yaw-rate command rad/s), J_s*, predicted headings (rad)."""
-
-    t: float
-    thrust: float
-    yaw_rate: float
-    j_s: float
-    headings: tuple[float, ...]
-    fallback: bool
+def vpc_output_msg(out: VPCOutput) -> JointState:
+    """:class:`VPCOutput` -> VPC_OUTPUT (``frame_id`` ``"fallback"`` when it is not to be flown); raises
+    :class:`InvalidInputError` on a non-finite value. :func:`parse_vpc_output` is its inverse."""
+    names = vpc_output_names(len(out.headings) - 1)
+    values = (out.thrust, out.yaw_rate, out.j_s, *out.headings)
+    return joint_state(out.t, names, values, frame_id=FALLBACK_FRAME if out.fallback else "")
 
 
 def parse_vpc_output(msg: JointState) -> VPCOutput:

@@ -61,8 +61,9 @@ If this node itself dies, ``mavlink_bridge`` stops streaming its (then stale) se
 autopilot fails safe (PX4's offboard-loss failsafe).
 
 The VPC's Q (for L = max Q), thrust bounds and yaw-rate command bound are declared here too, with
-the ``vpc_controller`` defaults, so one parameter file configures both; VPC commands are clamped to
-those bounds (counted as ``clamped_vpc_commands``) before they become the active setpoint.
+the ``vpc_controller`` defaults, so one parameter file configures both. A VPC command outside those
+bounds is never flown: that step is regular control (counted as ``vpc_commands_out_of_bounds``), the
+rule of the in-process runs too; the step itself is :class:`~spiral_avoid.core.supervisor_stage.SupervisorStage`'s.
 
 Guarded mode (``guard_*`` keys, beyond the paper, :mod:`spiral_avoid.core.guard`) runs in-process
 only for now (campaign, demo, replay): the node declares its keys like every other of the section
@@ -91,24 +92,21 @@ from spiral_avoid.core.errors import InvalidInputError
 from spiral_avoid.core.history import StampedHistory
 from spiral_avoid.core.local_params import LOCAL_SCHEMA, SUPERVISOR_VPC_KEYS
 from spiral_avoid.core.params import load_params
+from spiral_avoid.core.stage_records import Attitude, Reference, SupervisorState, Velocity
 from spiral_avoid.core.supervisor import (
+    OUT_OF_BOUNDS_NOTE,
     SOURCE_REGULAR,
     Mode,
     RegularController,
-    ResolutionSupervisor,
     SupervisorConfig,
-    SupervisorOutput,
-    setpoint_source,
 )
+from spiral_avoid.core.supervisor_stage import SupervisorStage
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import NodeConfigError, declare_node_params, run_node
 from spiral_avoid.nodes.health import InputSpec, NodeHealth, logger
 from spiral_avoid.nodes.input_gate import GatedCallbackGroup, gated_subscription
 from spiral_avoid.nodes.input_history import take_pending
 from spiral_avoid.nodes.messages import (
-    Attitude,
-    Reference,
-    VPCOutput,
     joint_state,
     parse_attitude,
     parse_reference,
@@ -220,7 +218,6 @@ class ResolutionSupervisorNode(Node):
         self.velocity_max_age_s = float(local["velocity_max_age_s"])
         self.attitude_max_age_s = float(local["attitude_max_age_s"])
         self.vpc_output_wait_s = float(local["vpc_output_wait_s"])
-        self.yaw_rate_cmd_max = float(local["yaw_rate_cmd_max_radps"])
         given = [n.strip() for n in str(local["watched_nodes"]).split(",") if n.strip()]
         watched = [n.lstrip("/") for n in given]
         self.liveness = NodeLiveness(watched, float(local["heartbeat_timeout_s"]))
@@ -232,13 +229,16 @@ class ResolutionSupervisorNode(Node):
         self._fallback_since: float | None = None
         """t_k of the first regular setpoint of the current stretch of regular control in ``avoiding`` mode."""
         self.cfg = SupervisorConfig.from_params(self.params, self.vpc_params)
-        self.supervisor = ResolutionSupervisor(self.cfg, dt=self.period_s)
+        self.stage = SupervisorStage(
+            self.cfg, dt=self.period_s, output_max_age_s=self.vpc_output_max_age_s, max_ahead_s=self.period_s
+        )
+        self.supervisor = self.stage.supervisor
         self.reference: Reference | None = None
         self.k_d: int | None = None  # from the reference; the supervisor is told at the first tick k >= k_d
-        self.vpc_output_history: StampedHistory[VPCOutput] = StampedHistory()
-        self.velocity_history: StampedHistory[tuple[float, float]] = StampedHistory()
+        self.vpc_output_history = self.stage.outputs
+        self.velocity_history: StampedHistory[Velocity] = StampedHistory()
         self.attitude_history: StampedHistory[Attitude] = StampedHistory()
-        self.last_output: SupervisorOutput | None = None
+        self.last_output: SupervisorState | None = None
         self.last_source = ""
         self._published_mode: Mode | None = None
         self._pending: _Tick | None = None
@@ -312,7 +312,7 @@ class ResolutionSupervisorNode(Node):
         out = self.health.accept("vpc_output", parse_vpc_output, msg, lambda v: v.t)
         if out is None:
             return
-        self.vpc_output_history.add(out.t, out)
+        self.stage.add_output(out)
         self.health.info(last_vpc_output_s=f"{out.t:.3f}")
         pending = self._pending
         if pending is not None and round(out.t / self.period_s) == pending.k:
@@ -326,9 +326,9 @@ class ResolutionSupervisorNode(Node):
 
     def on_velocity(self, msg: TwistStamped) -> None:
         """Store the latest vertical speed."""
-        v = self.health.accept("velocity", parse_velocity, msg, lambda v: v[0])
+        v = self.health.accept("velocity", parse_velocity, msg, lambda v: v.t)
         if v is not None:
-            self.velocity_history.add(v[0], v)
+            self.velocity_history.add(v.t, v)
 
     def on_diagnostics(self, msg: DiagnosticArray) -> None:
         """A watched node's report: its heartbeat (wall clock)."""
@@ -422,8 +422,8 @@ class ResolutionSupervisorNode(Node):
             sup.detect(self.k_d, self.reference.psi_kd)  # eq. (34): regular control for k < k_d
         z_dot = math.nan
         vel = self.velocity_history.at(now)
-        if vel is not None and age_ok(now, vel[0], self.velocity_max_age_s, max_ahead_s=self.period_s):
-            z_dot = vel[1]
+        if vel is not None and age_ok(now, vel.t, self.velocity_max_age_s, max_ahead_s=self.period_s):
+            z_dot = vel.z_dot
         else:
             self.health.drop("stale_velocity", f"velocity stale or missing at t={now:.3f} s: regular thrust = m g")
         psi: float | None = None
@@ -451,46 +451,25 @@ class ResolutionSupervisorNode(Node):
             self._step_lost(tick, lost)
             return
         self._lost_regular = None
-        out = self.vpc_output_history.at(now)
-        use_vpc = (
-            sup.mode is Mode.AVOIDING
-            and out is not None
-            and not out.fallback
-            and age_ok(now, out.t, self.vpc_output_max_age_s, max_ahead_s=self.period_s)
-        )
-        if use_vpc and out is not None:
-            res = sup.step(
-                k,
-                z_dot,
-                j_s=out.j_s,
-                predicted_headings=out.headings,
-                vpc_u=self._bounded(out.thrust, out.yaw_rate),
-                vpc_ok=True,
-                psi=psi,
-            )
-            source = setpoint_source(res.mode, res.note)
-        else:
-            why = ""
-            if sup.mode is Mode.AVOIDING:
-                why = "VPC output " + ("a fallback" if out is not None and out.fallback else "stale or missing")
-                self.health.drop("stale_vpc_output", f"{why} at t={now:.3f} s: regular control")
-            res = sup.step(k, z_dot, psi=psi)
-            source = SOURCE_REGULAR
-        if res.note:
-            self.health.info(last_note=res.note)
-        avoiding_on_regular = res.mode is Mode.AVOIDING and source == SOURCE_REGULAR
-        self._publish_setpoint(now, res.thrust_n, res.yaw_rate_cmd_radps, source,
-                               fallback_reason=(why or res.note) if avoiding_on_regular else None)
-        if math.isfinite(res.j_psi):
-            self.j_psi_pub.publish(Float64(data=float(res.j_psi)))
-        if res.switched:
+        st = self.stage.step(k, now, z_dot, psi)
+        if st.why:
+            self.health.drop("stale_vpc_output", f"{st.why} at t={now:.3f} s: regular control")
+        if st.note:
+            self.health.info(last_note=st.note)
+            if st.note.startswith(OUT_OF_BOUNDS_NOTE):
+                self.health.count("vpc_commands_out_of_bounds")
+        self._publish_setpoint(now, st.thrust_n, st.yaw_rate_cmd_radps, st.source,
+                               fallback_reason=st.regular_while_avoiding)
+        if math.isfinite(st.j_psi):
+            self.j_psi_pub.publish(Float64(data=float(st.j_psi)))
+        if st.switched:
             logger(self).info(
-                f"resolved at k_s={sup.k_s} (t={now:.3f} s): J_psi*={res.j_psi:.4f} <= epsilon={self.cfg.epsilon}"
+                f"resolved at k_s={sup.k_s} (t={now:.3f} s): J_psi*={st.j_psi:.4f} <= epsilon={self.cfg.epsilon}"
             )
             self.health.info(k_s=str(sup.k_s))
-        if res.mode is not self._published_mode:
-            self._publish_mode(res.mode)
-        self.last_output, self.last_source = res, source
+        if st.mode is not self._published_mode:
+            self._publish_mode(st.mode)
+        self.last_output, self.last_source = st, st.source
 
     def _step_lost(self, tick: _Tick, lost: list[str]) -> None:
         """A step while watched nodes are lost in ``avoiding`` mode: regular control (mode kept), holding the
@@ -516,13 +495,6 @@ class ResolutionSupervisorNode(Node):
         elif fallback_reason is None and self._fallback_since is not None:
             self._fallback_since = None
             self.health.info(regular_fallback_until_s=f"{t:.3f}")
-
-    def _bounded(self, thrust: float, yaw_rate: float) -> tuple[float, float]:
-        f = min(self.cfg.thrust_max_n, max(self.cfg.thrust_min_n, thrust))
-        w = min(self.yaw_rate_cmd_max, max(-self.yaw_rate_cmd_max, yaw_rate))
-        if abs(f - thrust) > 1e-6 or abs(w - yaw_rate) > 1e-6:
-            self.health.count("clamped_vpc_commands")
-        return f, w
 
     def _publish_mode(self, mode: Mode) -> None:
         self.mode_pub.publish(String(data=mode.value))

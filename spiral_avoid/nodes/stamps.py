@@ -5,6 +5,10 @@ from __future__ import annotations
 from builtin_interfaces.msg import Time as TimeMsg
 from rclpy.node import Node
 
+from spiral_avoid.core.history import age_ok
+
+__all__ = ["age_ok", "now_s", "time_msg"]
+
 
 def time_msg(t: float) -> TimeMsg:
     """Seconds -> builtin_interfaces/Time (``t`` >= 0)."""
@@ -15,8 +19,3 @@ def time_msg(t: float) -> TimeMsg:
 def now_s(node: Node) -> float:
     """The node clock's time in seconds (sim time when ``use_sim_time`` is set)."""
     return float(node.get_clock().now().nanoseconds) * 1e-9
-
-
-def age_ok(now: float, stamp: float, max_age_s: float, *, max_ahead_s: float = 0.0) -> bool:
-    """True when ``stamp`` lies in ``[now - max_age_s, now + max_ahead_s]`` (s)."""
-    return now - max_age_s <= stamp <= now + max_ahead_s

@@ -58,38 +58,32 @@ import time
 from collections import deque
 from typing import Any
 
-import numpy as np
 from geometry_msgs.msg import TwistStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64
 
-from spiral_avoid.core.angles import wrap
 from spiral_avoid.core.errors import InvalidInputError
-from spiral_avoid.core.history import StampedHistory
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
-from spiral_avoid.core.rates import FeatureEstimate
-from spiral_avoid.core.vpc import DEGENERATE_STATUS, SphericalVPC, VPCResult
-from spiral_avoid.core.vpc_model import VPCConfig, paper_cost
+from spiral_avoid.core.stage_records import Reference
+from spiral_avoid.core.vpc_model import VPCConfig
+from spiral_avoid.core.vpc_stage import VPCSkip, VPCStage, VPCStep
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import declare_node_params, run_node
 from spiral_avoid.nodes.health import InputSpec, NodeHealth, logger
 from spiral_avoid.nodes.input_gate import GatedCallbackGroup, gated_subscription
 from spiral_avoid.nodes.input_history import take_pending
 from spiral_avoid.nodes.messages import (
-    FALLBACK_FRAME,
-    Attitude,
-    Reference,
-    joint_state,
     parse_attitude,
     parse_features,
     parse_reference,
     parse_velocity,
+    vpc_output_msg,
     vpc_output_names,
 )
 from spiral_avoid.nodes.node_params import declare_local_params
-from spiral_avoid.nodes.stamps import age_ok, now_s
+from spiral_avoid.nodes.stamps import now_s
 
 NODE_NAME = "vpc_controller"
 LOCAL = LOCAL_SCHEMA[NODE_NAME]
@@ -116,15 +110,19 @@ class VPCControllerNode(Node):
         self.features_max_age_s = float(local["features_max_age_s"])
         self.state_max_age_s = float(local["state_max_age_s"])
         self.cfg = VPCConfig.from_params(self.params)
-        self.vpc = SphericalVPC(self.cfg)
+        # The stage's histories are written by the input group (or by a tick taking what is queued) and
+        # read by the control group; the reference is a whole-object swap.
+        self.stage = VPCStage(
+            self.cfg,
+            features_max_age_s=self.features_max_age_s,
+            state_max_age_s=self.state_max_age_s,
+            max_ahead_s=self.period_s,
+        )
+        self.vpc = self.stage.vpc
+        self.feature_history = self.stage.features
+        self.attitude_history = self.stage.attitude
+        self.velocity_history = self.stage.velocity
         self.names = vpc_output_names(self.cfg.horizon)
-        # Inputs, written by the input group (or by a tick taking what is queued), read by the control
-        # group: the reference as a whole-object swap, the rest as short histories by stamp.
-        self.reference: Reference | None = None
-        self.feature_history: StampedHistory[FeatureEstimate] = StampedHistory()
-        self.attitude_history: StampedHistory[Attitude] = StampedHistory()
-        self.velocity_history: StampedHistory[tuple[float, float]] = StampedHistory()
-        self._used_reference: Reference | None = None  # the reference the warm start belongs to
         self.solve_times: deque[float] = deque(maxlen=SOLVE_TIME_WINDOW)
 
         self.control_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
@@ -156,6 +154,11 @@ class VPCControllerNode(Node):
 
     # --- inputs ----------------------------------------------------------------------------------
 
+    @property
+    def reference(self) -> Reference | None:
+        """The reference s* in force (None before k_d)."""
+        return self.stage.reference
+
     def on_reference(self, msg: JointState) -> None:
         """Store the reference s* (a new one resets the controller's warm start)."""
         try:
@@ -163,10 +166,10 @@ class VPCControllerNode(Node):
         except InvalidInputError as exc:
             self.health.reject("reference", str(exc))
             return
-        if self.reference is not None and ref != self.reference:
-            logger(self).warning("reference changed: resetting the controller")
-        if ref != self.reference:
-            self.reference = ref
+        had = self.stage.reference
+        if self.stage.set_reference(ref):
+            if had is not None:
+                logger(self).warning("reference changed: resetting the controller")
             logger(self).info(
                 f"reference at t={ref.t:.3f} s: sigma*={math.degrees(ref.sigma_ref):.1f} deg, "
                 f"gamma*={math.degrees(ref.gamma_ref):.1f} deg"
@@ -188,9 +191,9 @@ class VPCControllerNode(Node):
 
     def on_velocity(self, msg: TwistStamped) -> None:
         """Store the vertical speed by stamp."""
-        v = self.health.accept("velocity", parse_velocity, msg, lambda v: v[0])
+        v = self.health.accept("velocity", parse_velocity, msg, lambda v: v.t)
         if v is not None:
-            self.velocity_history.add(v[0], v)
+            self.velocity_history.add(v.t, v)
 
     # --- control ---------------------------------------------------------------------------------
 
@@ -207,45 +210,26 @@ class VPCControllerNode(Node):
 
     def _tick(self, now: float) -> None:
         take_pending(self.input_subscriptions)  # inputs before control, also when this node fell behind
-        ref = self.reference
-        f, att = self.feature_history.at(now), self.attitude_history.at(now)
-        vel = self.velocity_history.at(now)
-        if ref is None:
-            self.health.note("ticks_without_reference", "no reference yet: no VPC output")
+        step = self.stage.step(now)
+        if isinstance(step, VPCSkip):
+            if step.expected:
+                self.health.note(step.counter, step.message)
+            else:
+                self.health.drop(step.counter, step.message)
             return
-        if f is None or not age_ok(now, f.t, self.features_max_age_s, max_ahead_s=self.period_s):
-            self.health.drop("stale_features", f"features stale or missing at t={now:.3f} s: no VPC output")
-            return
-        if att is None or not age_ok(now, att.t, self.state_max_age_s, max_ahead_s=self.period_s):
-            self.health.drop("stale_attitude", f"attitude stale or missing at t={now:.3f} s: no VPC output")
-            return
-        if vel is None or not age_ok(now, vel[0], self.state_max_age_s, max_ahead_s=self.period_s):
-            self.health.drop("stale_velocity", f"velocity stale or missing at t={now:.3f} s: no VPC output")
-            return
-        if self._used_reference is not ref:  # a new reference: no warm start from the old one
-            self.vpc.reset()
-            self._used_reference = ref
-        sigma, gamma = f.at(now)
-        x = np.array([vel[1], wrap(att.yaw), att.yaw_rate, sigma, gamma])
-        s_ref = (ref.sigma_ref, ref.gamma_ref)
-        res = self.vpc.step(x, s_ref)
-        self._publish(now, res, s_ref, ready=f.ready)
+        self._publish(step)
 
-    def _publish(self, now: float, res: VPCResult, s_ref: tuple[float, float], *, ready: bool) -> None:
-        fallback = res.fallback or not ready
+    def _publish(self, step: VPCStep) -> None:
+        res, out = step.result, step.output
         if res.fallback:
             self.health.count("vpc_fallbacks")
-            if res.stats.status == DEGENERATE_STATUS:
+            if step.degenerate:
                 self.health.count("vpc_degenerate")
             self.health.info(last_fallback_reason=res.reason)
-        elif not ready:
+        elif out.fallback:
             self.health.count("features_not_ready")
-        cost = res.cost
-        if not math.isfinite(cost):
-            cost = paper_cost(res.predicted_states, res.predicted_controls, s_ref, self.cfg)
-        values = [float(res.u[0]), float(res.u[1]), float(cost), *(float(v) for v in res.predicted_states[:, 1])]
         try:
-            msg = joint_state(now, self.names, values, frame_id=FALLBACK_FRAME if fallback else "")
+            msg = vpc_output_msg(out)
         except InvalidInputError as exc:
             self.health.drop("nonfinite_output", f"VPC output not published: {exc}")
             return
