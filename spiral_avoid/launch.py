@@ -124,7 +124,6 @@ import ctypes
 import dataclasses
 import fcntl
 import functools
-import itertools
 import json
 import math
 import os
@@ -797,62 +796,16 @@ def altitude_loss(down: Sequence[tuple[float, float]], t: float | None) -> float
 
 @dataclass
 class FlightSeries:
-    """What the monitor collects for the flight plot (``--plot``).
+    """What the monitor collects for the flight plot (``--plot``), every entry on its own instant.
 
-    ``own`` / ``intruder``: header stamp (sim time, ns) -> NED position (m). ``/supervisor/j_psi``,
-    ``/sim/range`` and ``/supervisor/mode`` carry no stamp: each is kept as ``(source_ns, arrival_s,
-    value)``, the publisher's DDS source timestamp (wall clock, ns; None if the middleware gave none)
-    and the monitor's sim clock when it arrived. ``setpoints``: ``(source_ns, stamp_ns)`` of every
-    ``/setpoint/active``, which the supervisor publishes, stamped ``t_k``, just before the J_psi*
-    and the mode of the same step; ``clock``: ``(source_ns, sim_ns)`` of every ``/clock``.
-    :meth:`step_time_s` and :meth:`sim_time_s` map a source timestamp to a sim time; neither depends on
-    when the message reached the monitor.
+    ``own`` / ``intruder``: header stamp (sim time, ns) -> NED position (m), of ``/sim/*/pose``.
+    ``states``: step k -> (mode, J_psi* or NaN) of ``/supervisor/state``, which the supervisor
+    publishes stamped t_k at each step. Nothing depends on when a message reached the monitor.
     """
 
     own: dict[int, tuple[float, float, float]] = field(default_factory=dict)
     intruder: dict[int, tuple[float, float, float]] = field(default_factory=dict)
-    clock: list[tuple[int, int]] = field(default_factory=list)
-    setpoints: list[tuple[int, int]] = field(default_factory=list)
-    j_psi: list[tuple[int | None, float, float]] = field(default_factory=list)
-    range_m: list[tuple[int | None, float, float]] = field(default_factory=list)
-    modes: list[tuple[int | None, float, str]] = field(default_factory=list)
-
-    def step_time_s(self, source_ns: int | None, arrival_s: float, *, period_s: float | None = None) -> float:
-        """Time t_k (s) of the supervisor step that published a message at wall time ``source_ns``.
-
-        The stamp of the latest setpoint the supervisor published before it (same callback, so exact
-        whenever the step ran); without one, :meth:`sim_time_s`.
-        """
-        if source_ns is not None and self.setpoints:
-            if any(a > b for a, b in itertools.pairwise(self.setpoints)):
-                self.setpoints.sort()
-            i = bisect.bisect_right(self.setpoints, (source_ns, 2**63)) - 1
-            if i >= 0:
-                return self.setpoints[i][1] * 1e-9
-        return self.sim_time_s(source_ns, arrival_s, period_s=period_s)
-
-    def sim_time_s(self, source_ns: int | None, arrival_s: float, *, period_s: float | None = None) -> float:
-        """Sim time (s) at which a message published at wall time ``source_ns`` was sent.
-
-        Falls back to ``arrival_s`` without a source timestamp or when no ``/clock`` precedes it.
-        With ``period_s``, a stretch of ``/clock`` messages the monitor missed is bridged: the sim
-        publishes one per step, evenly spaced in wall time, so the instant is interpolated.
-        """
-        if source_ns is None or not self.clock:
-            return arrival_s
-        if any(a > b for a, b in itertools.pairwise(self.clock)):
-            self.clock.sort()
-        i = bisect.bisect_right(self.clock, (source_ns, 2**63)) - 1
-        if i < 0:
-            return arrival_s
-        src0, sim0 = self.clock[i]
-        if period_s is not None and i + 1 < len(self.clock):
-            src1, sim1 = self.clock[i + 1]
-            period_ns = round(period_s * 1e9)
-            gap = (sim1 - sim0) // period_ns if period_ns > 0 else 0
-            if gap > 1 and src1 > src0:
-                return (sim0 + min(gap - 1, (gap * (source_ns - src0)) // (src1 - src0)) * period_ns) * 1e-9
-        return sim0 * 1e-9
+    states: dict[int, tuple[str, float]] = field(default_factory=dict)
 
 
 def build_flight_log(
@@ -871,13 +824,11 @@ def build_flight_log(
     One sample per control instant of the encounter at which both poses arrived (stamps from
     ``encounter_start_s`` to ``encounter_start_s + duration_s``): ``t`` = stamp - encounter start,
     ``own``, ``intruder``, ``range_m`` = |intruder - own| (bit-identical to what the sim publishes on
-    ``/sim/range`` for that instant: pairing the unstamped ``/sim/range`` by arrival could be one
-    instant off). ``j_psi``: the value the supervisor published in the step of the sample
-    (:meth:`FlightSeries.step_time_s`; NaN when none). ``mode``: the latest ``/supervisor/mode`` at or before
-    the sample, with the switches to ``avoiding`` and ``resolved`` placed exactly at ``k_d`` and ``k_s``
-    when their stamps are known. ``k_d`` / ``k_s``: indices of the samples at those stamps.
-    ``min_range_m`` / ``t_min_range_s`` (encounter time): the sim's segment-exact values when given,
-    else the sampled minimum.
+    ``/sim/range`` for that instant). ``j_psi`` and ``mode``: the supervisor's state of the sample's step
+    (:attr:`FlightSeries.states`; for a step whose state did not arrive, J_psi* NaN and the mode of the
+    latest earlier step that did, ``regular`` before any). ``k_d`` / ``k_s``: indices of the samples at
+    those stamps. ``min_range_m`` / ``t_min_range_s`` (encounter time): the sim's segment-exact values
+    when given, else the sampled minimum.
     """
     from spiral_avoid.core.supervisor import Mode
 
@@ -886,16 +837,7 @@ def build_flight_log(
     end_ns = math.inf if duration_s is None else start_ns + round(duration_s * 1e9)
     stamps = sorted(s for s in series.own if s in series.intruder and start_ns <= s <= end_ns)
     log = FlightLog(dt=dt)
-    j_by_k = {round(series.step_time_s(src, t, period_s=dt) / dt): v for src, t, v in series.j_psi}
-    changes = []
-    for src, t_arrival, m in series.modes:
-        t = series.step_time_s(src, t_arrival, period_s=dt)
-        if m == Mode.AVOIDING.value and k_d_stamp_s is not None:
-            t = k_d_stamp_s
-        elif m == Mode.RESOLVED.value and k_s_stamp_s is not None:
-            t = k_s_stamp_s
-        changes.append((round(t / dt), Mode(m)))
-    changes.sort(key=lambda c: c[0])
+    known = sorted(series.states)
     for s in stamps:
         k = round(s / dt_ns)
         own = np.asarray(series.own[s], dtype=float)
@@ -904,12 +846,10 @@ def build_flight_log(
         log.own.append(own)
         log.intruder.append(intr)
         log.range_m.append(float(np.linalg.norm(intr - own)))
-        log.j_psi.append(j_by_k.get(k, math.nan))
-        mode = Mode.REGULAR
-        for kc, m in changes:
-            if kc <= k:
-                mode = m
-        log.mode.append(mode)
+        state = series.states.get(k)
+        log.j_psi.append(state[1] if state is not None else math.nan)
+        i = bisect.bisect_right(known, k) - 1
+        log.mode.append(Mode(series.states[known[i]][0]) if i >= 0 else Mode.REGULAR)
     ks = [round(s / dt_ns) for s in stamps]
 
     def index(stamp_s: float | None) -> int | None:
@@ -947,7 +887,6 @@ class Monitor:
         from rclpy.node import Node
         from rclpy.parameter import Parameter
         from rclpy.signals import SignalHandlerOptions
-        from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64, String
 
@@ -973,6 +912,8 @@ class Monitor:
         self.encounter_json: str | None = None
         self.callbacks = 0
         """Messages handled (so :meth:`spin` can drain the queue)."""
+        self.bad_states = 0
+        """``/supervisor/state`` messages that did not parse (not plotted)."""
         self.flight: FlightSeries | None = FlightSeries() if collect_flight else None
         self.own_down: list[tuple[float, float]] = []
         """(stamp s, NED down m) of every ``/sim/own/pose``: the altitude after a node failure."""
@@ -987,13 +928,9 @@ class Monitor:
                     PoseStamped, topic.name, self._pose_cb(into), topics.stream_qos(topic, depth=200)
                 ))
             self._flight_subs.append(self.node.create_subscription(
-                JointState, topics.SETPOINT.name, self._on_setpoint,  # type: ignore[arg-type]
-                topics.stream_qos(topics.SETPOINT, depth=200),
+                JointState, topics.SUPERVISOR_STATE.name, self._on_state,
+                topics.stream_qos(topics.SUPERVISOR_STATE, depth=200),
             ))
-            clock_qos = topics.stream_qos(topics.CLOCK, depth=1000)
-            self._flight_subs.append(
-                self.node.create_subscription(Clock, topics.CLOCK.name, self._on_clock, clock_qos)  # type: ignore[arg-type]
-            )
             self._diag_pub = self.node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS.name,
                                                         topics.qos_for(topics.DIAGNOSTICS))
         callbacks: tuple[tuple[Any, Any, Any], ...] = (
@@ -1011,9 +948,7 @@ class Monitor:
             qos = topics.qos_for(topic) if topic.latched or not collect_flight else topics.stream_qos(topic, depth=200)
             if topic is topics.DIAGNOSTICS:  # deep: every vehicle of the domain reports on it, any publisher matches
                 qos = topics.subscription_qos(topic, depth=200)
-            sub = self.node.create_subscription(msg_type, topic.name, cb, qos)
-            if collect_flight and topic in (topics.J_PSI, topics.MODE, topics.TRUTH_RANGE):
-                self._flight_subs.append(sub)
+            self.node.create_subscription(msg_type, topic.name, cb, qos)
 
     # callbacks
     def _pose_cb(self, into: dict[int, tuple[float, float, float]]) -> Any:
@@ -1051,39 +986,33 @@ class Monitor:
             return status
         return status[len(prefix):] if status.startswith(prefix) and "/" not in status[len(prefix):] else None
 
-    def _on_mode(self, msg: Any, info: Any) -> None:
+    def _on_mode(self, msg: Any) -> None:
         self.callbacks += 1
         self.mode = str(msg.data)
         self.mode_sim_t.setdefault(self.mode, self.sim_time_s())
-        if self.flight is not None:
-            self.flight.modes.append((_source_ns(info), self.sim_time_s(), self.mode))
 
-    def _on_j_psi(self, msg: Any, info: Any) -> None:
+    def _on_j_psi(self, msg: Any) -> None:
         self.callbacks += 1
         self.j_psi = float(msg.data)
         if math.isfinite(self.j_psi):
             self.min_j_psi = min(self.min_j_psi, self.j_psi)
-        if self.flight is not None:
-            self.flight.j_psi.append((_source_ns(info), self.sim_time_s(), self.j_psi))
 
-    def _on_range(self, msg: Any, info: Any) -> None:
+    def _on_range(self, msg: Any) -> None:
         self.callbacks += 1
         self.range_m = float(msg.data)
+
+    def _on_state(self, msg: Any) -> None:
+        from spiral_avoid.core.errors import InvalidInputError
+        from spiral_avoid.nodes.messages import parse_supervisor_state
+
+        self.callbacks += 1
+        try:
+            _, k, mode, j_psi = parse_supervisor_state(msg)
+        except InvalidInputError:
+            self.bad_states += 1
+            return
         if self.flight is not None:
-            self.flight.range_m.append((_source_ns(info), self.sim_time_s(), self.range_m))
-
-    def _on_setpoint(self, msg: Any, info: Any) -> None:
-        self.callbacks += 1
-        src = _source_ns(info)
-        if self.flight is not None and src is not None:
-            st = msg.header.stamp
-            self.flight.setpoints.append((src, int(st.sec) * 1_000_000_000 + int(st.nanosec)))
-
-    def _on_clock(self, msg: Any, info: Any) -> None:
-        self.callbacks += 1
-        src = _source_ns(info)
-        if self.flight is not None and src is not None:
-            self.flight.clock.append((src, int(msg.clock.sec) * 1_000_000_000 + int(msg.clock.nanosec)))
+            self.flight.states[k] = (mode.value, j_psi)
 
     def _on_decision(self, msg: Any) -> None:
         self.callbacks += 1
@@ -1175,15 +1104,6 @@ def wait_for_recording(mon: Monitor, timeout_s: float, stop: Callable[[], bool] 
         if not behind or time.monotonic() >= deadline or stop():
             return behind
         mon.spin(0.05)
-
-
-def _source_ns(info: Any) -> int | None:
-    """The DDS source timestamp (ns, wall clock) of a received message, if the middleware gave one."""
-    try:
-        v = int(info["source_timestamp"])
-    except (KeyError, TypeError, ValueError):
-        return None
-    return v if v > 0 else None
 
 
 def _float(values: Mapping[str, str], key: str) -> float | None:
@@ -1426,7 +1346,7 @@ def write_plot(mon: Monitor, graph: Graph) -> dict[str, Any]:
     )
     summary: dict[str, Any] = {"path": None, "samples": len(log.t), "k_d": log.k_d, "k_s": log.k_s,
                                "j_psi_samples": sum(1 for v in log.j_psi if math.isfinite(v)),
-                               "j_psi_received": len(mon.flight.j_psi), "clocks_received": len(mon.flight.clock)}
+                               "states_received": len(mon.flight.states), "bad_states": mon.bad_states}
     if len(log.t) < 2:
         return {**summary, "error": f"only {len(log.t)} pose samples arrived"}
     from spiral_avoid.campaign.plots import plot_flight

@@ -172,8 +172,12 @@ def test_the_launcher_plots_the_flight_from_every_instant(graph_bag: tuple[Path,
     assert plot["samples"] == instants == len(own) == int(outcome["sim"]["instants"])
     assert plot["k_d"] == round(outcome["k_d_s"] / CONTROL_PERIOD_S)
     assert plot["k_s"] == round(outcome["k_s_s"] / CONTROL_PERIOD_S)
-    # Every J_psi* the supervisor published arrived and landed on the instant of its own step.
-    assert plot["j_psi_received"] == plot["j_psi_samples"] == bag.topics["/supervisor/j_psi"].count, plot
+    # Every J_psi* the supervisor published is plotted on its own step (from /supervisor/state).
+    assert plot["j_psi_samples"] == bag.topics["/supervisor/j_psi"].count, plot
+    assert plot["bad_states"] == 0 and plot["states_received"] >= plot["samples"], plot
+    states = [bag.decode(m) for m in bag.on("/supervisor/state")]
+    assert all(round(_stamp(bag, m) / (CONTROL_PERIOD_S * 1e9)) == int(st.position[0])
+               for m, st in zip(bag.on("/supervisor/state"), states, strict=True))
 
 
 def test_offline_replay_reproduces_the_graph_run(graph_bag: tuple[Path, dict[str, Any]], tmp_path: Path,

@@ -24,19 +24,11 @@ DT = 0.025
 DT_NS = 25_000_000
 START_K = 70
 """The encounter starts at sim time 70 * T_s = 1.75 s (after the pre-roll)."""
-WALL0 = 1_760_000_000_000_000_000
-
-
-def wall(k: float) -> int:
-    """Wall-clock source timestamp (ns) of ``/clock = k T_s``: one control period of wall time per step."""
-    return WALL0 + round(k * DT_NS)
 
 
 def series(*, steps: int = 20, drop_intruder: int | None = 3) -> FlightSeries:
     """An encounter of ``steps`` control periods as the monitor would have collected it."""
     s = FlightSeries()
-    for k in range(START_K - 5, START_K + steps + 3):  # pre-roll clocks, the encounter, 2 instants after its end
-        s.clock.append((wall(k), k * DT_NS))
     for i in range(-2, steps + 3):  # poses from before the start (never published, but ignore them) and after
         k = START_K + i
         s.own[k * DT_NS] = (0.1 * DT * i, 0.0, -10.0)
@@ -60,20 +52,23 @@ def test_one_sample_per_instant_of_the_encounter_at_which_both_poses_arrived() -
     assert all(math.isnan(v) for v in log.j_psi) and log.mode == [Mode.REGULAR] * 20
 
 
-def test_j_psi_and_modes_go_to_the_instant_their_publisher_was_in() -> None:
-    s = series(steps=20, drop_intruder=None)
+def supervised(s: FlightSeries, k_d: int, k_s: int, *, missing: tuple[int, ...] = ()) -> FlightSeries:
+    """The supervisor's stamped state of every step (J_psi* from k_d to k_s), but the ``missing`` ones."""
+    for k in range(START_K - 40, START_K + 23):
+        if k in missing:
+            continue
+        if k < k_d:
+            s.states[k] = ("regular", math.nan)
+        elif k < k_s:
+            s.states[k] = ("avoiding", 10.0 / (k - k_d + 1))
+        else:
+            s.states[k] = ("resolved", 10.0 / (k - k_d + 1) if k == k_s else math.nan)
+    return s
+
+
+def test_j_psi_and_modes_are_those_of_each_samples_own_step() -> None:
     k_d, k_s = START_K + 4, START_K + 12
-    # The supervisor's step: setpoint (stamped t_k), then J_psi*, 0.3 of a wall step after the /clock of t_k,
-    # arriving (monitor clock) one instant late.
-    for k in range(START_K, START_K + 21):
-        src = wall(k + 0.3)
-        if k in (k_d + 5, k_d + 6):
-            src = wall(k + 1.2)  # steps that ran after the next /clock was out (waiting for a late VPC output)
-        s.setpoints.append((src, k * DT_NS))
-        if k_d <= k <= k_s:
-            s.j_psi.append((src + 1000, (k + 1) * DT, 10.0 / (k - k_d + 1)))
-    s.modes += [(wall(START_K - 40), 0.0, "regular"), (wall(k_d + 0.3) + 2000, (k_d + 1) * DT, "avoiding"),
-                (wall(k_s + 0.3) + 2000, (k_s + 1) * DT, "resolved")]
+    s = supervised(series(steps=20, drop_intruder=None), k_d, k_s)
     log = build_flight_log(s, encounter_start_s=START_K * DT, dt=DT, duration_s=20 * DT,
                            k_d_stamp_s=k_d * DT, k_s_stamp_s=k_s * DT, min_range_m=0.9, t_min_range_s=0.123)
     assert len(log.t) == 21
@@ -88,26 +83,17 @@ def test_j_psi_and_modes_go_to_the_instant_their_publisher_was_in() -> None:
     assert (log.min_range_m, log.t_min_range_s) == (0.9, 0.123)  # the sim's segment-exact values
 
 
-def test_a_stretch_of_clocks_the_monitor_missed_is_bridged() -> None:
-    s = series(steps=20, drop_intruder=None)
-    s.clock = [c for c in s.clock if not START_K + 5 <= c[1] // DT_NS <= START_K + 12]
-    s.j_psi += [(wall(START_K + i + 0.3), 0.0, float(i)) for i in range(2, 16)]
+def test_a_step_whose_state_did_not_arrive_has_no_j_psi_and_the_mode_before_it() -> None:
+    k_d, k_s = START_K + 4, START_K + 12
+    s = supervised(series(steps=20, drop_intruder=None), k_d, k_s, missing=(k_d + 2, k_s))
     log = build_flight_log(s, encounter_start_s=START_K * DT, dt=DT, duration_s=20 * DT)
-    assert log.j_psi[2:16] == [float(i) for i in range(2, 16)]
-    assert sum(math.isfinite(v) for v in log.j_psi) == 14
-
-
-def test_without_source_timestamps_the_arrival_clock_is_used() -> None:
-    s = series(steps=8, drop_intruder=None)
-    s.clock.clear()
-    s.j_psi += [(None, (START_K + 2) * DT, 1.0), (None, (START_K + 3) * DT, 0.5)]
-    log = build_flight_log(s, encounter_start_s=START_K * DT, dt=DT, duration_s=8 * DT)
-    assert log.j_psi[2:4] == [1.0, 0.5] and sum(math.isfinite(v) for v in log.j_psi) == 2
+    assert math.isnan(log.j_psi[6]) and math.isnan(log.j_psi[12])
+    assert sum(math.isfinite(v) for v in log.j_psi) == 7
+    assert log.mode[6] is Mode.AVOIDING and log.mode[12] is Mode.AVOIDING and log.mode[13] is Mode.RESOLVED
 
 
 def test_the_built_log_plots(tmp_path: Path) -> None:
-    s = series(steps=40, drop_intruder=None)
-    s.j_psi += [(wall(START_K + k + 0.3), 0.0, 5.0 / k) for k in range(5, 30)]
+    s = supervised(series(steps=40, drop_intruder=None), START_K + 5, START_K + 29)
     log = build_flight_log(s, encounter_start_s=START_K * DT, dt=DT, duration_s=40 * DT,
                            k_d_stamp_s=(START_K + 5) * DT, k_s_stamp_s=(START_K + 29) * DT)
     out = plot_flight(log, tmp_path / "f.png", title="synthetic", epsilon=0.15)
@@ -303,14 +289,13 @@ def test_k_s_and_the_plot_follow_the_users_control_period(tmp_path: Path) -> Non
     mon = types.SimpleNamespace(
         sim=lambda: {"encounter_start_s": "1.0", "min_range_m": "0.9", "t_min_range_s": "2.0"},
         reference_stamp=2.0, diagnostics={"resolution_supervisor": {"k_s": "80"}}, mode_sim_t={},
-        decision=None, min_j_psi=math.inf, encounter_json=None,
+        decision=None, min_j_psi=math.inf, encounter_json=None, bad_states=0,
     )
     rec = launch.outcome_record(mon, graph, status="finished", exit_codes={}, wall_s=1.0)  # type: ignore[arg-type]
     assert rec["k_s_stamp_s"] == pytest.approx(80 * 0.05) and rec["k_s_s"] == pytest.approx(80 * 0.05 - 1.0)
     assert rec["outcome"] == "successful"
     s = FlightSeries()
     for k in range(20, 60):  # the encounter starts at sim time 1.0 s = 20 periods of 0.05 s
-        s.clock.append((WALL0 + k * 50_000_000, k * 50_000_000))
         s.own[k * 50_000_000] = (0.0, 0.0, -10.0)
         s.intruder[k * 50_000_000] = (3.0, 0.0, -10.0)
     mon.flight = s

@@ -16,7 +16,8 @@ INPUTS: tuple[topics.Topic, ...] = (topics.CAMERA_BEARING, topics.ATTITUDE, topi
 """Topics offline replay needs (their header stamps are the time base)."""
 
 OUTPUTS: tuple[topics.Topic, ...] = (
-    topics.FEATURES, topics.REFERENCE, topics.DECISION, topics.VPC_OUTPUT, topics.MODE, topics.J_PSI, topics.SETPOINT,
+    topics.FEATURES, topics.REFERENCE, topics.DECISION, topics.VPC_OUTPUT, topics.MODE, topics.J_PSI,
+    topics.SUPERVISOR_STATE, topics.SETPOINT,
 )
 """What the avoidance nodes publish; replay writes its own versions of these."""
 

@@ -43,7 +43,8 @@ FLIGHT_CHUNK_SIZE = 64 * 1024
 RECORDED_TOPICS = (
     topics.CLOCK, topics.ATTITUDE, topics.VELOCITY, topics.POSE, topics.CAMERA_ANGULAR_SIZE, topics.CAMERA_BEARING,
     topics.FEATURES,
-    topics.REFERENCE, topics.DECISION, topics.MODE, topics.J_PSI, topics.SETPOINT, topics.TRUTH_OWN,
+    topics.REFERENCE, topics.DECISION, topics.MODE, topics.J_PSI, topics.SUPERVISOR_STATE, topics.SETPOINT,
+    topics.TRUTH_OWN,
     topics.TRUTH_INTRUDER, topics.TRUTH_RANGE, topics.ENCOUNTER,
 )
 
@@ -155,7 +156,7 @@ class RecordingPipeline:
 
     def control_step(self, k: int, t: float, z_dot: float, psi: float, omega: float) -> ControlRecord:
         from spiral_avoid.nodes.avoidance_decision import decision_status
-        from spiral_avoid.nodes.messages import joint_state
+        from spiral_avoid.nodes.messages import joint_state, supervisor_state_msg
 
         self._emit_state(t)
         ns = _ns(t)
@@ -179,6 +180,7 @@ class RecordingPipeline:
                     ns)
         if math.isfinite(rec.j_psi):
             w.write_msg(topics.J_PSI.root_name, m.Float64(data=float(rec.j_psi)), ns)
+        w.write_msg(topics.SUPERVISOR_STATE.root_name, supervisor_state_msg(t, rec.k, rec.mode, rec.j_psi), ns)
         return rec
 
 

@@ -83,7 +83,7 @@ from spiral_avoid.nodes.naming import status_name
 
 REPORT_TOPIC = "/replay/report"
 REPLAY_OUTPUTS = (topics.FEATURES, topics.REFERENCE, topics.DECISION, topics.VPC_OUTPUT, topics.MODE, topics.J_PSI,
-                  topics.SETPOINT)
+                  topics.SUPERVISOR_STATE, topics.SETPOINT)
 
 
 def _ns(t: float) -> int:
@@ -300,7 +300,7 @@ def offline_outputs(res: ReplayResult) -> list[tuple[int, str, Any]]:
     from std_msgs.msg import Float64, String
 
     from spiral_avoid.nodes.avoidance_decision import decision_status
-    from spiral_avoid.nodes.messages import features_msg_from_estimate, joint_state
+    from spiral_avoid.nodes.messages import features_msg_from_estimate, joint_state, supervisor_state_msg
 
     out: list[tuple[int, str, Any]] = []
     for f in res.frames:
@@ -325,6 +325,7 @@ def offline_outputs(res: ReplayResult) -> list[tuple[int, str, Any]]:
                     joint_state(r.t, topics.SETPOINT_NAMES, (r.thrust_n, r.yaw_rate_cmd_radps), frame_id=r.source)))
         if math.isfinite(r.j_psi):
             out.append((ns, topics.J_PSI.root_name, Float64(data=float(r.j_psi))))
+        out.append((ns, topics.SUPERVISOR_STATE.root_name, supervisor_state_msg(r.t, r.k, r.mode, r.j_psi)))
     return out
 
 

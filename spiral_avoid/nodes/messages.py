@@ -25,6 +25,7 @@ from spiral_avoid.core.geometry import euler_from_quaternion
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.size_rate import MIN_ANGULAR_SIZE_RAD, SizeEstimate
 from spiral_avoid.core.stage_records import Attitude, Reference, Velocity, VPCOutput
+from spiral_avoid.core.supervisor import Mode
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import stamp_to_s
 from spiral_avoid.nodes.stamps import time_msg
@@ -250,3 +251,27 @@ def parse_vpc_output(msg: JointState) -> VPCOutput:
         tuple(values[3:]),
         msg.header.frame_id == FALLBACK_FRAME,
     )
+
+
+def supervisor_state_msg(t: float, k: int, mode: Mode, j_psi: float) -> JointState:
+    """One supervisor step -> SUPERVISOR_STATE, stamped ``t`` = t_k (s): ``frame_id`` the mode, position
+    [k, J_psi*], the J_psi* entry only while it is finite (no NaN on the wire)."""
+    step, jp = topics.SUPERVISOR_STATE_NAMES
+    if math.isfinite(j_psi):
+        return joint_state(t, (step, jp), (float(k), j_psi), frame_id=mode.value)
+    return joint_state(t, (step,), (float(k),), frame_id=mode.value)
+
+
+def parse_supervisor_state(msg: JointState) -> tuple[float, int, Mode, float]:
+    """SUPERVISOR_STATE -> ``(t_k s, k, mode, J_psi* or NaN)``; raises :class:`InvalidInputError` when malformed."""
+    names = tuple(msg.name)
+    if names not in (topics.SUPERVISOR_STATE_NAMES, topics.SUPERVISOR_STATE_NAMES[:1]):
+        raise InvalidInputError(f"supervisor state: expected names {list(topics.SUPERVISOR_STATE_NAMES)}, got {names}")
+    values = _finite(msg.position[: len(names)], "supervisor state")
+    if len(values) != len(names) or values[0] != round(values[0]):
+        raise InvalidInputError(f"supervisor state: bad values {list(msg.position)!r}")
+    try:
+        mode = Mode(msg.header.frame_id)
+    except ValueError:
+        raise InvalidInputError(f"supervisor state: unknown mode {msg.header.frame_id!r}") from None
+    return stamp_to_s(msg.header.stamp), int(values[0]), mode, values[1] if len(values) > 1 else math.nan

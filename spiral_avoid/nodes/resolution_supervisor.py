@@ -28,7 +28,10 @@ period), or the next tick comes first, the step runs with the newest output stam
 - ``/supervisor/j_psi`` (``std_msgs/Float64``): J_psi*, only while it is defined and finite
   (avoiding, with a fresh VPC output) since NaN never goes on the wire;
 - ``/supervisor/mode`` (``std_msgs/String``, latched): ``regular`` | ``avoiding`` | ``resolved``, at
-  start and on every change.
+  start and on every change;
+- ``/supervisor/state`` (``sensor_msgs/JointState``): the step's stamped state, ``frame_id`` the mode,
+  ``position`` [k, J_psi*] (the J_psi* entry only while finite), so a consumer puts mode and J_psi* on
+  their step without pairing unstamped messages by arrival.
 
 Fail-operational (issue 11). A dead or hung avoidance node (``watched_nodes``: feature_ingest,
 avoidance_decision, vpc_controller) is detected two ways:
@@ -112,6 +115,7 @@ from spiral_avoid.nodes.messages import (
     parse_reference,
     parse_velocity,
     parse_vpc_output,
+    supervisor_state_msg,
 )
 from spiral_avoid.nodes.naming import status_name
 from spiral_avoid.nodes.node_params import declare_local_params
@@ -257,6 +261,9 @@ class ResolutionSupervisorNode(Node):
         self.setpoint_pub = self.create_publisher(JointState, topics.SETPOINT.name, topics.qos_for(topics.SETPOINT))
         self.j_psi_pub = self.create_publisher(Float64, topics.J_PSI.name, topics.qos_for(topics.J_PSI))
         self.mode_pub = self.create_publisher(String, topics.MODE.name, topics.qos_for(topics.MODE))
+        self.state_pub = self.create_publisher(
+            JointState, topics.SUPERVISOR_STATE.name, topics.qos_for(topics.SUPERVISOR_STATE)
+        )
         # Every input behind a gate (frame_id, rate limit; nodes/input_gate.py): a flood of any of them
         # is cut to its bucket and paused, so it cannot starve the 40 Hz tick.
         h, g = self.health, GatedCallbackGroup()
@@ -462,6 +469,7 @@ class ResolutionSupervisorNode(Node):
                                fallback_reason=st.regular_while_avoiding)
         if math.isfinite(st.j_psi):
             self.j_psi_pub.publish(Float64(data=float(st.j_psi)))
+        self.state_pub.publish(supervisor_state_msg(now, k, st.mode, st.j_psi))
         if st.switched:
             logger(self).info(
                 f"resolved at k_s={sup.k_s} (t={now:.3f} s): J_psi*={st.j_psi:.4f} <= epsilon={self.cfg.epsilon}"
@@ -478,6 +486,7 @@ class ResolutionSupervisorNode(Node):
             self._lost_regular = RegularController(self.cfg)  # psi_hold: the heading of this step
         thrust, yaw_rate = self._lost_regular.command(tick.z_dot, tick.psi, self.period_s)
         self._publish_setpoint(tick.t, thrust, yaw_rate, SOURCE_REGULAR, fallback_reason=f"{', '.join(lost)} lost")
+        self.state_pub.publish(supervisor_state_msg(tick.t, tick.k, self.supervisor.mode, math.nan))
 
     def _publish_setpoint(self, t: float, thrust: float, yaw_rate: float, source: str, *,
                           fallback_reason: str | None) -> None:

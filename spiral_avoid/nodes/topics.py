@@ -141,6 +141,9 @@ VPC_SOLVE_TIME = Topic("vpc/solve_time", "std_msgs/msg/Float64", "-", "s", 0.025
 MODE = Topic("supervisor/mode", "std_msgs/msg/String", "-", "regular|avoiding|resolved", 0.0,
              "resolution_supervisor", ("mavlink_bridge",), latched=True, rate_limit_hz=5.0, rate_burst=5)
 J_PSI = Topic("supervisor/j_psi", "std_msgs/msg/Float64", "-", "-", 0.025, "resolution_supervisor", ())
+SUPERVISOR_STATE = Topic("supervisor/state", "sensor_msgs/msg/JointState", "-",
+                         "name [step(, j_psi)], position [k, J_psi*]; frame_id = mode; stamp = t_k", 0.025,
+                         "resolution_supervisor", (), frame_ids=("regular", "avoiding", "resolved"))
 SETPOINT = Topic("setpoint/active", "sensor_msgs/msg/JointState", "body FRD",
                  "position [thrust N, yaw_rate rad/s]", 0.025, "resolution_supervisor", ("mavlink_bridge",),
                  frame_ids=("vpc", "regular"), rate_limit_hz=120.0, rate_burst=24)
@@ -156,11 +159,13 @@ DIAGNOSTICS = Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "-", 
 
 ALL_TOPICS = (
     CAMERA_BEARING, CAMERA_ANGULAR_SIZE, ATTITUDE, VELOCITY, POSE, FEATURES, REFERENCE, DECISION, VPC_OUTPUT,
-    VPC_SOLVE_TIME, MODE, J_PSI, SETPOINT, TRUTH_OWN, TRUTH_INTRUDER, TRUTH_RANGE, ENCOUNTER, CLOCK, DIAGNOSTICS,
+    VPC_SOLVE_TIME, MODE, J_PSI, SUPERVISOR_STATE, SETPOINT, TRUTH_OWN, TRUTH_INTRUDER, TRUTH_RANGE, ENCOUNTER,
+    CLOCK, DIAGNOSTICS,
 )
 
 VPC_OUTPUT_FIXED = ("thrust", "yaw_rate", "j_s")
 SETPOINT_NAMES = ("thrust", "yaw_rate")
+SUPERVISOR_STATE_NAMES = ("step", "j_psi")
 FEATURE_NAMES = ("sigma", "gamma")
 SIZE_NAME = "angular_size"
 """Name of the apparent-size entry: the only one of CAMERA_ANGULAR_SIZE, the optional third of FEATURES."""
