@@ -60,11 +60,10 @@ footer, ``metadata.yaml``) and holds the nodes' final messages. Its exit status 
 (``spiral-avoid-replay DIR``).
 
 Flight plot (``--plot FILE.png``): the monitor also collects ``/sim/own/pose`` and
-``/sim/intruder/pose`` (stamped, one pair per control instant), ``/supervisor/j_psi`` and
-``/supervisor/mode`` (unstamped: each is given the stamp of the setpoint the supervisor published
-just before it in the same step, matched by DDS source timestamp), ``/sim/range`` and ``/clock``.
-The simulator waits for the monitor too (it reports on ``/diagnostics`` once all these topics have
-a matched publisher), so no instant of the encounter is missed. At the end it builds a
+``/sim/intruder/pose`` (stamped, one pair per control instant) and ``/supervisor/state`` (the
+supervisor's mode and J_psi* of each step, stamped t_k), so every value lands on its own instant
+whenever it arrives. The simulator waits for the monitor too (it reports on ``/diagnostics`` once
+these topics have a matched publisher), so no instant of the encounter is missed. At the end it builds a
 :class:`~spiral_avoid.sim.closed_loop.FlightLog` (:func:`build_flight_log`) and draws it with
 :func:`~spiral_avoid.campaign.plots.plot_flight`.
 
