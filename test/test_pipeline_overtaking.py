@@ -69,7 +69,7 @@ def test_cue_truth_decides_with_the_flag_passed_with_the_frames_unchanged_by_siz
         assert plain.decision == full.decision
         est = full.filter.estimate(full.k_d * DT)  # type: ignore[operator]
         want = decide(est.sigma, est.gamma, est.decision_sigma_dot, est.decision_gamma_dot, overtaking=flag,
-                      cfg=full.decision_cfg)
+                      cfg=full.decision_stage.cfg)
         assert full.decision == want
         assert (full.overtaking_used, full.overtaking_source, full.overtaking_truth) == (flag, "truth", flag)
         # the image cue is evaluated alongside and kept, it does not decide

@@ -1,5 +1,6 @@
-"""The VPC and supervisor stages exercised directly with records (no rclpy): what each step samples,
-refuses, labels and flies. The nodes and the in-process pipeline are built from these same classes."""
+"""The four avoidance stages (features, decision, VPC, supervisor) exercised directly with records (no
+rclpy): what each step samples, refuses, labels and flies. The nodes and the in-process pipeline are
+built from these same classes."""
 
 from __future__ import annotations
 
@@ -9,6 +10,13 @@ from typing import Any
 
 import pytest
 
+from spiral_avoid.core.angles import wrap
+from spiral_avoid.core.decision import DecisionConfig, decide
+from spiral_avoid.core.decision_stage import DecisionInput, DecisionStage
+from spiral_avoid.core.errors import InvalidInputError, ParameterError
+from spiral_avoid.core.feature_stage import FeatureStage
+from spiral_avoid.core.geometry import derotate_bearing, mount_from_rpy
+from spiral_avoid.core.image_cue import ImageCueConfig
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.stage_records import Attitude, Reference, SupervisorState, Velocity, VPCOutput
 from spiral_avoid.core.supervisor import OUT_OF_BOUNDS_NOTE, Mode, SupervisorConfig
@@ -182,3 +190,69 @@ def test_supervisor_stage_stops_at_k_s_and_says_so() -> None:
     assert [s.mode for s in states] == [Mode.RESOLVED, Mode.RESOLVED]
     assert [s.switched for s in states] == [True, False]
     assert stage.supervisor.k_s == 11 and states[0].j_psi == pytest.approx(0.01)
+
+
+# --- decision stage ------------------------------------------------------------------------------
+
+# (case, cue, override, ground truth, expected value used, expected source)
+OVERTAKING = [
+    ("override true beats everything", "truth", True, False, True, "override"),
+    ("override false beats truth", "truth", False, True, False, "override"),
+    ("truth true", "truth", None, True, True, "truth"),
+    ("truth false", "truth", None, False, False, "truth"),
+    ("no ground truth reads as false", "truth", None, None, False, "truth"),
+    ("image ignores ground truth (no size: not overtaking)", "image", None, True, False, "image"),
+    ("override beats the image cue", "image", True, None, True, "override"),
+]
+
+
+@pytest.mark.parametrize(("case", "cue", "override", "truth", "used", "source"), OVERTAKING,
+                         ids=[c[0] for c in OVERTAKING])
+def test_decision_stage_takes_its_overtaking_input_in_order_of_precedence(
+    params: dict[str, dict[str, Any]], case: str, cue: str, override: bool | None, truth: bool | None, used: bool,
+    source: str,
+) -> None:
+    p = params["avoidance_decision"]
+    stage = DecisionStage(DecisionConfig.from_params(p), ImageCueConfig.from_params(p), cue=cue, override=override)
+    rec = stage.decide(DecisionInput(2.5, FEATURES, None, 4.0, 0.0, (0.1, 0.0, 0.0), truth))
+    assert (rec.overtaking.used, rec.overtaking.source, rec.overtaking.truth) == (used, source, truth), case
+    assert rec.overtaking.cue.reason == "no_size"  # the image cue is computed and reported whatever decides
+    expected = decide(FEATURES.sigma, FEATURES.gamma, FEATURES.decision_sigma_dot, FEATURES.decision_gamma_dot,
+                      overtaking=used, cfg=stage.cfg)
+    assert rec.decision == expected
+    assert rec.reference == Reference(2.5, expected.sigma_ref, expected.gamma_ref, wrap(4.0))
+
+
+def test_decision_stage_refuses_an_unknown_cue(params: dict[str, dict[str, Any]]) -> None:
+    p = params["avoidance_decision"]
+    with pytest.raises(ParameterError, match="overtaking_cue"):
+        DecisionStage(DecisionConfig.from_params(p), ImageCueConfig.from_params(p), cue="radar")
+
+
+# --- feature stage -------------------------------------------------------------------------------
+
+
+def test_feature_stage_derotates_through_the_mount_then_filters(params: dict[str, dict[str, Any]]) -> None:
+    rpy = (0.0, math.radians(-20.0), 0.0)
+    stage = FeatureStage.from_mount_rpy(params["feature_ingest"], rpy)
+    bearing = (1.0, 0.2, -0.1)
+    est = stage.frame(0.1, bearing, 0.05, -0.02)
+    f = derotate_bearing(bearing, 0.05, -0.02, mount=mount_from_rpy(rpy))
+    assert (est.t, est.sigma, est.gamma, est.frames) == (0.1, f.sigma, f.gamma, 1)  # a first frame: its own value
+    with pytest.raises(InvalidInputError):
+        stage.frame(0.2, (0.0, 0.0, 0.0), 0.0, 0.0)
+
+
+def test_feature_stage_counts_a_size_once_and_reports_sizes_only_while_they_arrive(
+    params: dict[str, dict[str, Any]]
+) -> None:
+    stage = FeatureStage.from_params(params["feature_ingest"], None)
+    assert stage.size_estimate(0.0) is None  # before the first size
+    assert stage.size(0.1, 0.02) and not stage.size(0.1, 0.03)  # the same stamp again: not fused twice
+    assert stage.size(0.2, 0.021)
+    gap = stage.size_filter.cfg.max_gap_s
+    held = stage.size_estimate(0.2 + gap)
+    assert held is not None and held.frames == 2
+    assert stage.size_estimate(0.2 + gap + 0.01) is None  # sizes stopped: no size for the cue any more
+    with pytest.raises(InvalidInputError):
+        stage.size(0.3, math.nan)

@@ -26,13 +26,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from spiral_avoid.core.angles import wrap
-from spiral_avoid.core.decision import Decision, DecisionConfig, decide
+from spiral_avoid.core.decision import Decision, DecisionConfig
+from spiral_avoid.core.decision_stage import DecisionInput, DecisionRecord, DecisionStage
 from spiral_avoid.core.errors import InvalidInputError
-from spiral_avoid.core.geometry import Mat3, derotate_bearing, mount_from_rpy
+from spiral_avoid.core.feature_stage import FeatureStage, camera_mount
+from spiral_avoid.core.geometry import Mat3
 from spiral_avoid.core.guard import CollisionCourseMonitor, GuardConfig, GuardState, closes_height_gap
-from spiral_avoid.core.image_cue import ImageCue, ImageCueConfig, check_cue, image_overtaking_cue
-from spiral_avoid.core.rates import FeatureEstimate, FeatureRateFilter, RateFilterConfig
-from spiral_avoid.core.size_rate import SizeEstimate, SizeFilterConfig, SizeRateFilter
+from spiral_avoid.core.image_cue import ImageCue, ImageCueConfig
+from spiral_avoid.core.rates import FeatureEstimate
+from spiral_avoid.core.size_rate import SizeEstimate
 from spiral_avoid.core.stage_records import Reference
 from spiral_avoid.core.supervisor import SOURCE_REGULAR, Mode, SupervisorConfig
 from spiral_avoid.core.supervisor_stage import SupervisorStage
@@ -72,16 +74,6 @@ class PipelineCounters:
     rejections: list[str] = field(default_factory=list)
 
 
-def _camera_mount(params: Mapping[str, Mapping[str, Any]]) -> Mat3 | None:
-    """The camera mount of the parameters (``camera_mount_rpy_rad``: the feature-ingest stage's, which
-    defaults to the simulator's camera), so every runtime de-rotates through the same mount."""
-    for node in ("feature_ingest", "quadrotor_sim"):
-        rpy = params.get(node, {}).get("camera_mount_rpy_rad")
-        if rpy is not None:
-            return mount_from_rpy(rpy)
-    return None
-
-
 class AvoidancePipeline:
     """Stateful chain for one encounter; ``avoidance=False`` flies regular control only."""
 
@@ -95,12 +87,11 @@ class AvoidancePipeline:
         overtaking_cue: str = "truth",
     ) -> None:
         self.avoidance = avoidance
-        self.mount = mount if mount is not None else _camera_mount(params)
+        self.mount = mount if mount is not None else camera_mount(params)
         self.dt = float(params["vpc_controller"]["control_period_s"])
-        self.filter = FeatureRateFilter(RateFilterConfig.from_params(params["feature_ingest"]))
-        self.size_filter = SizeRateFilter(SizeFilterConfig.from_params(params["feature_ingest"]))
-        self._last_size_t: float | None = None
-        self.decision_cfg = DecisionConfig.from_params(params["avoidance_decision"])
+        self.features = FeatureStage.from_params(params["feature_ingest"], self.mount)
+        self.filter = self.features.filter
+        self.size_filter = self.features.size_filter
         vpc_cfg = VPCConfig.from_params(params["vpc_controller"])
         self.vpc_stage = VPCStage(vpc_cfg, vpc=vpc)
         self.vpc = self.vpc_stage.vpc
@@ -152,8 +143,7 @@ class AvoidancePipeline:
         counted as a rejection but does not reject the bearing. ``own_velocity_ned`` (m/s), the
         autopilot's velocity at ``t``, is kept for the image overtaking cue (a bad one likewise)."""
         try:
-            f = derotate_bearing(bearing_cam, roll, pitch, mount=self.mount)
-            est = self.filter.update(t, f.sigma, f.gamma)
+            est = self.features.frame(t, bearing_cam, roll, pitch)
         except InvalidInputError as exc:
             self._reject(t, exc)
             return None
@@ -164,8 +154,7 @@ class AvoidancePipeline:
             self._take_velocity(t, own_velocity_ned)
         if angular_size_rad is not None:
             try:
-                self.size_filter.update(t, angular_size_rad)
-                self._last_size_t = t
+                self.features.size(t, angular_size_rad)
             except InvalidInputError as exc:
                 self._reject(t, exc)
         return est
@@ -184,16 +173,17 @@ class AvoidancePipeline:
         return self.avoidance and (self.guard is not None or self.supervisor.mode is not Mode.RESOLVED)
 
     def size_estimate(self, t: float) -> SizeEstimate | None:
-        """The apparent-size estimate predicted to ``t`` (s), or None before the first size."""
-        return None if self._last_size_t is None else self.size_filter.estimate(t)
+        """The apparent-size estimate predicted to ``t`` (s) while sizes arrive (:class:`FeatureStage`), else None."""
+        return self.features.size_estimate(t)
 
     # --- overtaking cue at k_d ---------------------------------------------------------------------
 
     def _init_overtaking(self, p: Mapping[str, Any], cue: str) -> None:
-        self.overtaking_cue = check_cue(cue)
-        self.image_cue_cfg = ImageCueConfig.from_params(p)
-        self.overtaking_override: bool | None = bool(p["overtaking"]) if bool(p["overtaking_override"]) else None
-        """The manual value (``avoidance_decision.overtaking`` when ``overtaking_override``), else None."""
+        override = bool(p["overtaking"]) if bool(p["overtaking_override"]) else None
+        self.decision_stage = DecisionStage(
+            DecisionConfig.from_params(p), ImageCueConfig.from_params(p), cue=cue, override=override
+        )
+        self.overtaking_cue = self.decision_stage.cue
         self.overtaking_truth: bool | None = None
         """Ground truth at k_d: the flag passed with the latest frame (None before k_d or without truth)."""
         self.overtaking_image: bool | None = None
@@ -212,28 +202,20 @@ class AvoidancePipeline:
             return
         self._own_velocity = (float(a[0]), float(a[1]), float(a[2]))
 
-    def _overtaking_cues(
-        self, t: float, psi: float, omega: float, est: FeatureEstimate
-    ) -> tuple[bool | None, ImageCue, bool, str]:
-        """Both cues at ``t``: (ground truth or None, the image cue, the value that decides, its source)."""
+    def _decide(self, t: float, psi: float, omega: float, est: FeatureEstimate) -> DecisionRecord:
+        """The decision stage on the features of ``t`` with this instant's ground truth (if any)."""
         ov = self.overtaking() if callable(self.overtaking) else self.overtaking
-        truth = None if ov is None else bool(ov)
-        cue = image_overtaking_cue(
-            est, self.size_estimate(t), psi=psi, omega=omega, own_velocity_ned=self._own_velocity,
-            cfg=self.image_cue_cfg,
-        )
-        if self.overtaking_override is not None:
-            return truth, cue, self.overtaking_override, "override"
-        if self.overtaking_cue == "image":
-            return truth, cue, cue.overtaking, "image"
-        return truth, cue, bool(truth), "truth"
+        return self.decision_stage.decide(DecisionInput(
+            t, est, self.size_estimate(t), psi, omega, self._own_velocity, None if ov is None else bool(ov)
+        ))
 
-    def _overtaking_at_kd(self, t: float, psi: float, omega: float, est: FeatureEstimate) -> bool:
-        """Evaluate both cues at k_d, keep them on the pipeline, and return the one that decides."""
-        truth, cue, used, source = self._overtaking_cues(t, psi, omega, est)
-        self.overtaking_truth, self.image_cue, self.overtaking_image = truth, cue, cue.overtaking
-        self.overtaking_used, self.overtaking_source = used, source
-        return used
+    def _decide_at_kd(self, t: float, psi: float, omega: float, est: FeatureEstimate) -> None:
+        """The decision at k_d; both overtaking cues are kept on the pipeline."""
+        rec = self._decide(t, psi, omega, est)
+        ov = rec.overtaking
+        self.overtaking_truth, self.image_cue, self.overtaking_image = ov.truth, ov.cue, ov.cue.overtaking
+        self.overtaking_used, self.overtaking_source = ov.used, ov.source
+        self._adopt(rec)
 
     # --- guarded mode (open: beyond the paper; spiral_avoid.core.guard) ----------------------------
 
@@ -275,7 +257,8 @@ class AvoidancePipeline:
         state = mon.step(t)
         self.guard_state = state
         if est.ready and sup.redecision_due(k, state):
-            new = self._decide(est, self._overtaking_cues(t, psi, omega, est)[2])
+            rec = self._decide(t, psi, omega, est)
+            new = rec.decision
             if closes_height_gap(est.sigma, new.sigma_ref):
                 was = sup.mode
                 sup.decline_redecision(k)
@@ -287,18 +270,13 @@ class AvoidancePipeline:
             else:
                 if self._first_decision is None:
                     self._first_decision = self.decision
-                self._set_decision(t, psi, new)  # the VPC stage starts the new spiral cold
+                self._adopt(rec)  # the VPC stage starts the new spiral cold
                 sup.redecide(k, wrap(psi))
                 self.guard_events.append(
                     f"t={t:.3f} s: re-decision {sup.redecisions}: {state.reason}; {new.branch}"
                 )
         self._guard_mode = sup.mode
         return state
-
-    def _decide(self, est: FeatureEstimate, overtaking: bool) -> Decision:
-        """Algorithms 1-2 on the features and decision rates of ``est``."""
-        return decide(est.sigma, est.gamma, est.decision_sigma_dot, est.decision_gamma_dot,
-                      overtaking=overtaking, cfg=self.decision_cfg)
 
     def control_step(self, k: int, t: float, z_dot: float, psi: float, omega: float) -> ControlRecord:
         """Run decision (once; guarded mode may re-decide), VPC and supervisor at step ``k``, time ``t`` (s).
@@ -312,7 +290,7 @@ class AvoidancePipeline:
         sup = self.supervisor
         psi_w = wrap(psi) if math.isfinite(psi) else None
         if self.avoidance and sup.k_d is None and est is not None and est.ready and math.isfinite(psi):
-            self._set_decision(t, psi, self._decide(est, self._overtaking_at_kd(t, psi, omega, est)))
+            self._decide_at_kd(t, psi, omega, est)
             sup.detect(k, wrap(psi))
         # --- guarded mode (open: beyond the paper): collision-course monitor, re-decisions -------
         gs = self._guard_step(k, t, psi, omega, est) if self.guard is not None else None
@@ -342,8 +320,8 @@ class AvoidancePipeline:
             source=out.source,
         )
 
-    def _set_decision(self, t: float, psi: float, decision: Decision) -> None:
+    def _adopt(self, rec: DecisionRecord) -> None:
         """The decision in force and its reference s* (a new reference restarts the VPC cold)."""
-        self.decision = decision
-        self.reference = Reference(t, decision.sigma_ref, decision.gamma_ref, wrap(psi))
-        self.vpc_stage.set_reference(self.reference)
+        self.decision = rec.decision
+        self.reference = rec.reference
+        self.vpc_stage.set_reference(rec.reference)

@@ -4,7 +4,8 @@ Subscribes ``/avoidance/features`` (``sensor_msgs/JointState`` from ``feature_in
 ``/vehicle/attitude`` (``sensor_msgs/Imu``) and ``/vehicle/velocity`` (``geometry_msgs/TwistStamped``,
 NED). The first features message with ``effort[0] == 1`` (rate filter ready), fresh on the node
 clock and with an attitude sample within ``attitude_max_age_s`` of its stamp, defines k_d: the
-node runs :func:`~spiral_avoid.core.decision.decide` on its features and decision rates
+node runs :class:`~spiral_avoid.core.decision_stage.DecisionStage` (the in-process pipeline's too:
+:func:`~spiral_avoid.core.decision.decide` with the overtaking input) on its features and decision rates
 (``effort[2:4]``; ``velocity`` if a message lacks them), records ``psi_kd`` = heading (ZYX yaw of
 that attitude, rad) and publishes, latched (transient-local, depth 1, so late joiners get them):
 
@@ -52,10 +53,11 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.core.angles import wrap
-from spiral_avoid.core.decision import Decision, DecisionConfig, decide
+from spiral_avoid.core.decision import Decision, DecisionConfig
+from spiral_avoid.core.decision_stage import DecisionInput, DecisionStage
 from spiral_avoid.core.errors import InvalidInputError, ParameterError
 from spiral_avoid.core.history import StampedHistory
-from spiral_avoid.core.image_cue import ImageCue, ImageCueConfig, check_cue, image_overtaking_cue
+from spiral_avoid.core.image_cue import ImageCue, ImageCueConfig, check_cue
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.rates import FeatureEstimate
 from spiral_avoid.core.size_rate import SizeEstimate
@@ -152,8 +154,6 @@ class AvoidanceDecisionNode(Node):
         self.velocity_max_age_s = float(local["velocity_max_age_s"])
         self.features_max_age_s = float(local["features_max_age_s"])
         self.max_ahead_s = image_period
-        self.cfg = DecisionConfig.from_params(self.params)
-        self.cue_cfg = ImageCueConfig.from_params(self.params)
         try:
             cue_choice = check_cue(str(self.params["overtaking_cue"]))
         except ParameterError as exc:
@@ -161,6 +161,11 @@ class AvoidanceDecisionNode(Node):
         if cue_choice == "truth":
             logger(self).info("overtaking_cue 'truth' is the in-process simulator's ground truth; the graph has "
                               "none and derives the overtaking cue from the image (overtaking_override: manual)")
+        # The graph has no ground truth: cue "truth" is the image cue here; the override is read at k_d.
+        self.stage = DecisionStage(
+            DecisionConfig.from_params(self.params), ImageCueConfig.from_params(self.params), cue="image"
+        )
+        self.cfg = self.stage.cfg
         self.attitudes: StampedHistory[Attitude] = StampedHistory(ATTITUDE_DEPTH, what="attitude")
         self.velocities: deque[tuple[float, tuple[float, float, float]]] = deque(maxlen=VELOCITY_HISTORY)
         self.image_cue: ImageCue | None = None
@@ -253,39 +258,28 @@ class AvoidanceDecisionNode(Node):
             self.health.reject("features_size", str(exc))
             return None
 
-    def _overtaking(self, f: FeatureEstimate, att: Attitude, size: SizeEstimate | None) -> bool:
-        """The overtaking input at k_d: the image cue, or the manual value when overridden."""
-        cue = image_overtaking_cue(
-            f, size, psi=wrap(att.yaw), omega=att.yaw_rate, own_velocity_ned=self.velocity_near(f.t), cfg=self.cue_cfg
-        )
-        self.image_cue = cue
-        if bool(self.get_parameter("overtaking_override").value):
-            self.overtaking_source = "override"
-            return bool(self.get_parameter("overtaking").value)
-        self.overtaking_source = "image"
-        return cue.overtaking
-
     def _decide(self, f: FeatureEstimate, att: Attitude, size: SizeEstimate | None) -> None:
-        psi_kd = wrap(att.yaw)
-        overtaking = self._overtaking(f, att, size)
+        override = bool(self.get_parameter("overtaking_override").value)
+        self.stage.override = bool(self.get_parameter("overtaking").value) if override else None
         try:
-            d = decide(
-                f.sigma, f.gamma, f.decision_sigma_dot, f.decision_gamma_dot, overtaking=overtaking, cfg=self.cfg
-            )
-            ref = joint_state(f.t, topics.REFERENCE_NAMES, (d.sigma_ref, d.gamma_ref, psi_kd))
+            rec = self.stage.decide(DecisionInput(f.t, f, size, wrap(att.yaw), att.yaw_rate, self.velocity_near(f.t)))
+            ref = joint_state(f.t, topics.REFERENCE_NAMES, (rec.reference.sigma_ref, rec.reference.gamma_ref,
+                                                            rec.reference.psi_kd))
         except InvalidInputError as exc:
             self.health.reject("decision_input", str(exc))
             return
+        d, ov, psi_kd = rec.decision, rec.overtaking, rec.reference.psi_kd
+        self.image_cue, self.overtaking_source = ov.cue, ov.source
         self.decision, self.psi_kd, self.k_d_s = d, psi_kd, f.t
         self.ref_pub.publish(ref)
         self.decision_pub.publish(decision_status(
-            d, psi_kd=psi_kd, k_d_s=f.t, overtaking=overtaking, source=self.overtaking_source, cue=self.image_cue
+            d, psi_kd=psi_kd, k_d_s=f.t, overtaking=ov.used, source=ov.source, cue=ov.cue
         ))
-        self.health.info(decided="true", k_d_s=f"{f.t:.3f}", branch=d.branch, overtaking=str(overtaking).lower(),
-                         overtaking_source=self.overtaking_source)
-        why = self.image_cue.detail if self.image_cue is not None else ""
+        used = str(ov.used).lower()
+        self.health.info(decided="true", k_d_s=f"{f.t:.3f}", branch=d.branch, overtaking=used,
+                         overtaking_source=ov.source)
         logger(self).info(f"decision at k_d (t={f.t:.3f} s, psi_kd={psi_kd:.3f} rad): {d.explanation}; "
-                          f"overtaking {str(overtaking).lower()} ({self.overtaking_source}: {why})")
+                          f"overtaking {used} ({ov.source}: {ov.cue.detail})")
 
 
 def main(argv: list[str] | None = None) -> int:

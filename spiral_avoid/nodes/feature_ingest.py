@@ -11,7 +11,8 @@ sample (``bearings_attitude_late``): so the graph pairs each frame with its own 
 the in-process loop does, whatever the transport's timing. The bearing is then expressed in the body
 frame through the camera mount, levelled with roll and pitch (eq. 19,
 :func:`~spiral_avoid.core.geometry.derotate_bearing`) and fused by the feature-rate filter at the
-bearing's stamp (:class:`~spiral_avoid.core.rates.FeatureRateFilter`).
+bearing's stamp (:class:`~spiral_avoid.core.rates.FeatureRateFilter`): the stage
+:class:`~spiral_avoid.core.feature_stage.FeatureStage`, which the in-process pipeline uses too.
 
 Subscribes ``/camera/angular_size`` (``sensor_msgs/JointState``, ``name ["angular_size"]``,
 ``position [theta]`` rad, stamped with its bearing's stamp) too, when the camera reports sizes: a
@@ -66,12 +67,11 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.core.errors import InvalidInputError
-from spiral_avoid.core.geometry import Mat3, derotate_bearing, mount_from_rpy
+from spiral_avoid.core.feature_stage import FeatureStage
 from spiral_avoid.core.history import SNAP_S, StampedHistory
 from spiral_avoid.core.local_params import LOCAL_SCHEMA
 from spiral_avoid.core.params import load_params
-from spiral_avoid.core.rates import FeatureRateFilter, RateFilterConfig
-from spiral_avoid.core.size_rate import SizeEstimate, SizeFilterConfig, SizeRateFilter
+from spiral_avoid.core.size_rate import SizeEstimate
 from spiral_avoid.core.stage_records import Attitude
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.common import declare_node_params, run_node, stamp_to_s
@@ -116,13 +116,12 @@ class FeatureIngestNode(Node):
         """A bearing (stamp s, camera-frame vector) waiting for the attitude of its instant (``wait_timer``)."""
         self.bearing_max_age_s = float(local["bearing_max_age_s"])
         self.max_ahead_s = image_period
-        rpy = [float(v) for v in local["camera_mount_rpy_rad"]]
-        self.mount: Mat3 | None = mount_from_rpy(rpy)
-        self.filter = FeatureRateFilter(RateFilterConfig.from_params(self.params))
-        self.size_filter = SizeRateFilter(SizeFilterConfig.from_params(self.params))
+        self.stage = FeatureStage.from_mount_rpy(self.params, [float(v) for v in local["camera_mount_rpy_rad"]])
+        self.mount = self.stage.mount
+        self.filter = self.stage.filter
+        self.size_filter = self.stage.size_filter
         self.sizes: StampedHistory[tuple[float, float]] = StampedHistory()
         """(stamp s, theta rad) of the sizes not fused yet, looked up by their bearing's stamp."""
-        self._last_size_t: float | None = None
         self._last_bearing_t: float | None = None
         self.attitudes: StampedHistory[Attitude] = StampedHistory(ATTITUDE_DEPTH, what="attitude")
         self.health = NodeHealth(
@@ -202,25 +201,18 @@ class FeatureIngestNode(Node):
 
     def _fuse_size(self, t: float, theta: float) -> bool:
         """Fuse the size of the frame at ``t`` (once); False when rejected or fused already."""
-        if self._last_size_t is not None and abs(t - self._last_size_t) <= SNAP_S:
-            return False
         try:
-            self.size_filter.update(t, theta)
+            return self.stage.size(t, theta)
         except InvalidInputError as exc:
             self.health.reject("bad_size", f"size at t={t:.3f} s: {exc}")
             return False
-        self._last_size_t = t
-        return True
 
     def _size_for(self, t: float) -> SizeEstimate | None:
         """Fuse the size stamped ``t`` if one is held; the size estimate at ``t`` while sizes arrive, else None."""
         held = self.sizes.at(t)
         if held is not None and abs(held[0] - t) <= SNAP_S:
             self._fuse_size(t, held[1])
-        last = self._last_size_t
-        if last is None or t - last > self.size_filter.cfg.max_gap_s:
-            return None
-        return self.size_filter.estimate(t)
+        return self.stage.size_estimate(t)
 
     def on_bearing(self, msg: Vector3Stamped) -> None:
         """De-rotate one bearing, update the rate filter, publish the features."""
@@ -258,8 +250,7 @@ class FeatureIngestNode(Node):
             self.health.reject("no_attitude", f"bearing at t={t:.3f} s: {exc}")
             return
         try:
-            f = derotate_bearing(p, att.roll, att.pitch, mount=self.mount)
-            est = self.filter.update(t, f.sigma, f.gamma)
+            est = self.stage.frame(t, p, att.roll, att.pitch)
         except InvalidInputError as exc:
             self.health.reject("bad_bearing", f"bearing at t={t:.3f} s: {exc}")
             return
