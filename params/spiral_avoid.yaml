@@ -10,22 +10,24 @@
     mass_kg: 0.66                  # open in the paper: chosen so hover thrust m*g = 6.47 N lies inside [6, 7] N
     gravity_mps2: 9.81
     yaw_rate_lag_per_s: 5.89       # eq. (23)
+    # The expected uncertainties of Table II, one value each for the whole graph: feature_ingest fuses with
+    # measurement noise std vs_s and decides to be ready at decision-rate std vs_sdot; avoidance_decision's
+    # threshold is eta = vs_s * vs_sdot (Algorithms 1-2). The simulated camera's own noise is
+    # quadrotor_sim.camera_feature_noise_std_rad (the world, which need not match the assumption).
+    feature_bound_rad: 0.04        # vs_s (Table II prints N(0, vs I2); read as the standard deviation of q_s)
+    rate_bound_radps: 0.04         # vs_sdot (12 frames, 1.1 s, to a rate std this low at the defaults)
 
 feature_ingest:
   ros__parameters:
-    feature_noise_std_rad: 0.04    # vs_s read as the standard deviation of q_s (Table II prints N(0, vs I2))
     rate_process_noise: 0.05       # open in the paper: white-acceleration PSD of the feature-rate filter, rad^2/s^3
     max_frame_gap_s: 1.0           # open: a gap longer than this restarts the rate filter
     min_frames_for_rate: 5         # open: frames before the rate estimate is trusted (0.4 s at 10 Hz)
     decision_process_noise: 0.001  # open: PSD of the slow filter whose rates feed Algorithms 1-2 (steady rate std 0.029 rad/s)
-    ready_rate_std_radps: 0.04     # decide once that rate std <= vs_sdot = 0.04 rad/s (12 frames, 1.1 s, at the defaults)
     size_noise_std: 0.05           # open: std of ln(angular size) per frame, the camera's relative size noise
     size_process_noise: 0.001      # open: PSD of the expansion-rate filter on ln(angular size), 1/s^3
 
 avoidance_decision:
   ros__parameters:
-    feature_bound_rad: 0.04        # vs_s
-    rate_bound_radps: 0.04         # vs_sdot; eta = vs_s * vs_sdot
     sigma_offset_rad: 0.610865238  # sigma_o* = 35 deg (Algorithm 1)
     head_on_half_angle_rad: 0.174532925  # open: |gamma| below 10 deg in D counts as head-on, CAR 162(2)
     # Overtaking (CAR 162(3)): the paper assumes "a qualitative measure of the rate of change of object size".

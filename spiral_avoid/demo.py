@@ -36,7 +36,7 @@ def fly_head_on(seed: int = 1) -> FlightLog:
     common = params["vpc_controller"]
     plant = ModelPlant(VPCConfig.from_params(common))
     cam_cfg = CameraConfig(
-        feature_noise_std_rad=float(params["feature_ingest"]["feature_noise_std_rad"]),
+        feature_noise_std_rad=float(params["quadrotor_sim"]["camera_feature_noise_std_rad"]),
         image_period_s=float(common["image_period_s"]),
         control_period_s=float(common["control_period_s"]),
     )

@@ -100,10 +100,12 @@ def test_eta_maps_to_rate_bound_exactly(params: Params) -> None:
     settings = build_settings(parse_grid(["eta=0.0004,0.0064"], params), params, None)
     assert [s.params["avoidance_decision"]["rate_bound_radps"] for s in settings[:2]] == [0.0004 / fb, 0.0064 / fb]
     assert all(s.params["avoidance_decision"]["feature_bound_rad"] == fb for s in settings)
+    # vs_sdot is one value for every node (the feature filter's readiness too): set in every section
     assert [s.overrides for s in settings[:2]] == [
-        {"avoidance_decision": {"rate_bound_radps": 0.0004 / fb}},
-        {"avoidance_decision": {"rate_bound_radps": 0.0064 / fb}},
+        {section: {"rate_bound_radps": 0.0004 / fb} for section in params},
+        {section: {"rate_bound_radps": 0.0064 / fb} for section in params},
     ]
+    assert all(s.params[section]["rate_bound_radps"] == 0.0004 / fb for section in params for s in settings[:1])
     # with feature_bound_rad swept too, each setting divides by its own feature bound
     both = build_settings(parse_grid(["avoidance_decision.feature_bound_rad=0.02,0.05", "eta=0.001"], params),
                           params, None)

@@ -88,6 +88,9 @@ def _cases() -> list[Case]:
         Case("quadrotor_sim", ("--ros-args", "-p", "seed:=-5"), "'seed'"),
         Case("feature_ingest", ("--ros-args", "-p", "min_frames_for_rate:=2.5"), "'min_frames_for_rate'"),
         Case("avoidance_decision", ("--ros-args", "-p", "feature_bound_rad:=2.0"), "'feature_bound_rad'"),
+        # a key of earlier versions, now one common key: the error says which
+        Case("feature_ingest", ("--ros-args", "-p", "feature_noise_std_rad:=0.05"),
+             "'feature_noise_std_rad' is now 'feature_bound_rad' under '/**'"),
     ]
     return cases
 

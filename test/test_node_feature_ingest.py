@@ -132,7 +132,7 @@ def test_rates_converge_for_a_moving_target(rig: Rig) -> None:
     assert first >= min_frames - 1
     assert ready == [0.0] * first + [1.0] * (n - first)  # ... and it stays ready
     assert all(len(m.effort) == 5 for m in feats)
-    assert feats[first].effort[4] <= float(node.params["ready_rate_std_radps"]) < feats[first - 1].effort[4]
+    assert feats[first].effort[4] <= float(node.params["rate_bound_radps"]) < feats[first - 1].effort[4]
     last = feats[-1]
     t_end = 0.1 * (n - 1)
     assert last.position[0] == pytest.approx(1.3 + sigma_dot * t_end, abs=1e-3)

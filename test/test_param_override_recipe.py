@@ -16,15 +16,15 @@ PARAMS = Path(__file__).resolve().parents[1] / "params" / "spiral_avoid.yaml"
 
 
 @pytest.mark.parametrize(("override", "expected"), [
-    ("feature_ingest:feature_noise_std_rad:=0.06", 0.06),  # the recipe
-    ("feature_noise_std_rad:=0.06", 0.04),  # the file's node section wins over /**
+    ("feature_ingest:rate_process_noise:=0.08", 0.08),  # the recipe
+    ("rate_process_noise:=0.08", 0.05),  # the file's node section wins over /**
 ])
 def test_node_qualified_override_beats_the_params_file(override: str, expected: float) -> None:
     ctx = rclpy.Context()
     rclpy.init(args=["--ros-args", "--params-file", str(PARAMS), "-p", override], context=ctx)
     try:
         node = FeatureIngestNode(context=ctx)
-        assert node.get_parameter("feature_noise_std_rad").value == pytest.approx(expected)
+        assert node.get_parameter("rate_process_noise").value == pytest.approx(expected)
         node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)

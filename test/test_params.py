@@ -8,8 +8,10 @@ from typing import Any
 
 import pytest
 
+from spiral_avoid.core.decision import DecisionConfig
 from spiral_avoid.core.errors import ParameterError
 from spiral_avoid.core.params import CROSS_CHECKS, cross_check, load_params
+from spiral_avoid.core.rates import RateFilterConfig
 
 DEFAULT = Path(__file__).resolve().parents[1] / "params" / "spiral_avoid.yaml"
 
@@ -109,3 +111,30 @@ def test_a_non_utf8_file_is_refused_in_one_line(tmp_path: Path) -> None:
     with pytest.raises(ParameterError, match="not UTF-8") as err:
         load_params([p])
     assert "\n" not in str(err.value)
+
+
+def test_vs_s_and_vs_sdot_are_one_value_for_the_filter_and_the_decision(tmp_path: Path) -> None:
+    """eta = vs_s * vs_sdot assumes the feature filter's noise and readiness: one key each, under /**."""
+    p = load_params()
+    for key in ("feature_bound_rad", "rate_bound_radps"):
+        assert {section[key] for section in p.values()} == {0.04}
+    fi, dec = p["feature_ingest"], p["avoidance_decision"]
+    rate_cfg = RateFilterConfig.from_params(fi)
+    assert (rate_cfg.measurement_std_rad, rate_cfg.ready_rate_std_radps) == (fi["feature_bound_rad"],
+                                                                              fi["rate_bound_radps"])
+    assert DecisionConfig.from_params(dec).eta == rate_cfg.measurement_std_rad * rate_cfg.ready_rate_std_radps
+    # one node given another value: refused, naming the key and both values
+    text = DEFAULT.read_text().replace("feature_ingest:\n  ros__parameters:\n",
+                                       "feature_ingest:\n  ros__parameters:\n    rate_bound_radps: 0.05\n", 1)
+    with pytest.raises(ParameterError, match="'rate_bound_radps' must be the same for every node") as err:
+        load_params([write(tmp_path, text)])
+    assert "feature_ingest 0.05" in str(err.value) and "avoidance_decision 0.04" in str(err.value)
+
+
+@pytest.mark.parametrize(("old", "new"), [("feature_noise_std_rad", "feature_bound_rad"),
+                                          ("ready_rate_std_radps", "rate_bound_radps")])
+def test_a_key_merged_into_a_common_one_says_what_replaced_it(tmp_path: Path, old: str, new: str) -> None:
+    text = DEFAULT.read_text().replace("feature_ingest:\n  ros__parameters:\n",
+                                       f"feature_ingest:\n  ros__parameters:\n    {old}: 0.04\n", 1)
+    with pytest.raises(ParameterError, match=f"unknown parameter '{old}'.*is now '{new}' under '/\\*\\*'"):
+        load_params([write(tmp_path, text)])

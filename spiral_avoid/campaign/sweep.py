@@ -4,9 +4,11 @@
 the same encounters (same ``--mix``, ``--encounters``, ``--seed``, so the same per-encounter
 seeds). ``KEY`` is
 
-- ``eta``: the decision threshold ``eta = feature_bound_rad * rate_bound_radps`` (rad^2/s) of the
-  ``avoidance_decision`` section; a value ``v`` sets ``rate_bound_radps = v / feature_bound_rad``
-  and keeps ``feature_bound_rad``;
+- ``eta``: the decision threshold ``eta = feature_bound_rad * rate_bound_radps`` (rad^2/s); a value
+  ``v`` sets ``rate_bound_radps = v / feature_bound_rad`` and keeps ``feature_bound_rad``. Both are the
+  paper's uncertainty bounds vs_s and vs_sdot, one value for every node (``/**``): a swept vs_sdot is
+  also the decision-rate std at which ``feature_ingest``'s filter is ready, so k_d moves with it, as one
+  assumption of the paper should (any common key swept as ``section.key`` is set for every node);
 - ``epsilon``: the stopping threshold, ``resolution_supervisor.epsilon``;
 - any ``section.key`` of the loaded parameters (int, float, bool or string), e.g.
   ``resolution_supervisor.lambda=0.05,0.1``. A string's allowed values are checked by the code that
@@ -45,7 +47,7 @@ from spiral_avoid.campaign.report import TYPE_KEYS, write_summary
 from spiral_avoid.campaign.stats import wilson
 from spiral_avoid.core.decision import DecisionConfig
 from spiral_avoid.core.errors import SpiralAvoidError
-from spiral_avoid.core.params import ParamSpec, ParamValue, load_params, spec_for, validate_value
+from spiral_avoid.core.params import COMMON, ONE_VALUE_KEYS, ParamSpec, ParamValue, load_params, spec_for, validate_value
 from spiral_avoid.core.rates import RateFilterConfig
 from spiral_avoid.core.supervisor import SupervisorConfig
 from spiral_avoid.core.vpc_model import VPCConfig
@@ -69,6 +71,8 @@ ETA_MAPPING = "eta = feature_bound_rad * rate_bound_radps; a swept eta sets rate
 # Keys that cannot change a flight without avoidance (the decision and the stop never run).
 BASELINE_FREE_SECTIONS = frozenset({DECISION})
 BASELINE_FREE_KEYS = frozenset({EPSILON_KEY, ("resolution_supervisor", "lambda")})
+"""With :data:`~spiral_avoid.core.params.ONE_VALUE_KEYS` (vs_s, vs_sdot: the filter's and the decision's,
+in every section), the keys a flight without avoidance never reads."""
 # quadrotor_sim keys read only when generating encounters: the sweep flies one fixed encounter set.
 ENCOUNTER_KEYS = frozenset({
     "t_cpa_min_s", "t_cpa_max_s", "r0_min_m", "r0_max_m", "intruder_speed_max_mps", "miss_distance_min_m",
@@ -225,7 +229,19 @@ def _overrides(values: Mapping[str, ParamValue], axes: Sequence[Axis], base: Par
         eta = values[ETA]
         assert isinstance(eta, float)
         ov.setdefault(DECISION, {})[RATE_BOUND[1]] = eta / fb
-    return ov
+    return _common_everywhere(ov, base)
+
+
+def _common_everywhere(ov: Overrides, base: Params) -> Overrides:
+    """``ov`` with each common key (``/**``: the same for every node, e.g. vs_s and vs_sdot, which the feature
+    filter and the decision share) set in every node section, whichever section the axis named."""
+    out: Overrides = {s: dict(kv) for s, kv in ov.items()}
+    for kv in ov.values():
+        for k, v in kv.items():
+            if k in COMMON:
+                for section in base:
+                    out.setdefault(section, {})[k] = v
+    return out
 
 
 def check_params(params: Params) -> None:
@@ -312,7 +328,7 @@ def baseline_overrides(ov: Overrides) -> Overrides:
     out: Overrides = {}
     for s, kv in ov.items():
         for k, v in kv.items():
-            if s not in BASELINE_FREE_SECTIONS and (s, k) not in BASELINE_FREE_KEYS:
+            if s not in BASELINE_FREE_SECTIONS and (s, k) not in BASELINE_FREE_KEYS and k not in ONE_VALUE_KEYS:
                 out.setdefault(s, {})[k] = v
     return out
 

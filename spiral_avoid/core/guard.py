@@ -11,7 +11,7 @@ only from what the camera and the attitude give (never range, never ground truth
   :class:`CollisionCourseMonitor` fits straight lines (:class:`SlopeWindow`) to ``sigma`` and
   ``alpha`` over the last ``window_s`` seconds of frames; ``w = hypot(sigma_dot, sin(sigma)
   alpha_dot)``. The slope's standard deviation is the least-squares one for the camera's frame
-  noise vs_s (``feature_noise_std_rad``), about 0.008 rad/s over 3 s at 10 Hz; the decision
+  noise vs_s (``feature_bound_rad``), about 0.008 rad/s over 3 s at 10 Hz; the decision
   filter's rates (0.029 rad/s) were too noisy for the test below.
 * **decreasing range**: the apparent size ``theta`` grows: its expansion rate ``E = d ln(theta)/dt
   = -r_dot/r`` (1/s, see :mod:`spiral_avoid.core.size_rate`), the slope of ``ln(theta)`` over the
@@ -131,7 +131,7 @@ class GuardConfig:
             avoiding_action=str(sup["guard_avoiding_action"]),
             hold_vertical_speed_mps=float(sup["guard_hold_vertical_speed_mps"]),
             receding_stop_s=float(sup["guard_receding_stop_s"]),
-            measurement_std_rad=float(ing["feature_noise_std_rad"]),
+            measurement_std_rad=float(ing["feature_bound_rad"]),
             size_noise_std=float(ing["size_noise_std"]),
             max_gap_s=float(ing["max_frame_gap_s"]),
         )

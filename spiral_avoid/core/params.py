@@ -47,22 +47,39 @@ COMMON: dict[str, ParamSpec] = {
     "mass_kg": _f(0.01, 100.0, "kg", "vehicle mass used by the VPC model and the simulator"),
     "gravity_mps2": _f(0.0, 20.0, "m/s^2", "g"),
     "yaw_rate_lag_per_s": _f(0.01, 100.0, "1/s", "first-order yaw-rate lag of eq. (23)"),
+    "feature_bound_rad": _f(1e-6, 1.0, "rad", "vs_s, the feature uncertainty: the rate filter's measurement "
+                            "noise std and, with vs_sdot, eta"),
+    "rate_bound_radps": _f(1e-6, 10.0, "rad/s", "vs_sdot, the feature-rate uncertainty: the decision-rate std at "
+                           "which the decision is taken and, with vs_s, eta"),
 }
+
+ONE_VALUE_KEYS = ("feature_bound_rad", "rate_bound_radps")
+"""The paper's uncertainty bounds vs_s and vs_sdot: one assumption shared by the feature filter (its noise,
+when it is ready) and the decision (eta = vs_s * vs_sdot), so every node section must have the same value
+(:func:`load_params` refuses a file that gives one node another)."""
+
+REMOVED_KEYS = {
+    "feature_noise_std_rad": "feature_bound_rad",
+    "ready_rate_std_radps": "rate_bound_radps",
+}
+"""Keys of earlier versions that are now one common key: old name -> the key under ``/**`` that replaced it."""
+
+
+def removed_hint(key: str) -> str:
+    """'' or, for a key of :data:`REMOVED_KEYS`, the sentence saying what replaced it."""
+    new = REMOVED_KEYS.get(key)
+    return f" ('{key}' is now '{new}' under '/**', shared by every node)" if new else ""
 
 SCHEMA: dict[str, dict[str, ParamSpec]] = {
     "feature_ingest": {
-        "feature_noise_std_rad": _f(1e-6, 1.0, "rad", "feature measurement noise std"),
         "rate_process_noise": _f(1e-9, 100.0, "rad^2/s^3", "rate filter white-acceleration PSD"),
         "max_frame_gap_s": _f(0.0, 60.0, "s", "gap after which the rate filter restarts"),
         "min_frames_for_rate": ParamSpec("int", 2, 100, "frames", "frames before rates are trusted"),
         "decision_process_noise": _f(1e-9, 100.0, "rad^2/s^3", "slow (decision) rate filter PSD"),
-        "ready_rate_std_radps": _f(1e-6, 10.0, "rad/s", "decision-rate std at which the decision is taken"),
         "size_noise_std": _f(1e-6, 1.0, "", "std of ln(angular size) per frame (expansion-rate filter)"),
         "size_process_noise": _f(1e-9, 100.0, "1/s^3", "expansion-rate filter PSD on ln(angular size)"),
     },
     "avoidance_decision": {
-        "feature_bound_rad": _f(0.0, 1.0, "rad", "vs_s, expected feature uncertainty"),
-        "rate_bound_radps": _f(0.0, 1.0, "rad/s", "vs_sdot, expected feature-rate uncertainty"),
         "sigma_offset_rad": _f(0.0, math.pi / 2, "rad", "sigma_o*, Algorithm 1 offset"),
         "head_on_half_angle_rad": _f(0.0, math.pi / 2, "rad", "|gamma| counted as head-on"),
         "overtaking_cue": ParamSpec(
@@ -367,7 +384,7 @@ def load_params(  # noqa: C901 (over the size limits: to be split)
                     raise ParameterError(f"{path}: parameter '{key}' is not one every node has: give it under "
                                          "the section of the node(s) it is for, not '/**'")
                 if own_spec is None:
-                    raise ParameterError(f"{path}: unknown parameter '{key}' for node '{node}'")
+                    raise ParameterError(f"{path}: unknown parameter '{key}' for node '{node}'{removed_hint(key)}")
                 if ros_types:
                     check_ros_type(f"{path}: {node}", key, value, own_spec)
                 validate_value(f"{path}: {node}", key, value, own_spec)
@@ -377,7 +394,7 @@ def load_params(  # noqa: C901 (over the size limits: to be split)
         for key, value in extra.items():
             spec = spec_for(node, key, table)
             if spec is None:
-                raise ParameterError(f"override: unknown parameter '{key}' for node '{node}'")
+                raise ParameterError(f"override: unknown parameter '{key}' for node '{node}'{removed_hint(key)}")
             nodes.setdefault(node, {})[key] = validate_value(f"override: {node}", key, value, spec)
     result: dict[str, dict[str, Any]] = {}
     for node, specs in table.items():
@@ -387,7 +404,18 @@ def load_params(  # noqa: C901 (over the size limits: to be split)
             raise ParameterError(f"node '{node}': missing parameter(s) {', '.join(missing)}")
         cross_check(f"node '{node}'", merged)
         result[node] = merged
+    check_one_value(result)
     return result
+
+
+def check_one_value(params: Mapping[str, Mapping[str, Any]]) -> None:
+    """Every node section has the same value of each :data:`ONE_VALUE_KEYS` key; raises :class:`ParameterError`."""
+    for key in ONE_VALUE_KEYS:
+        values = {node: section[key] for node, section in params.items() if key in section}
+        if len(set(values.values())) > 1:
+            given = ", ".join(f"{node} {v!r}" for node, v in sorted(values.items()))
+            raise ParameterError(f"parameter '{key}' must be the same for every node (it is one assumption of the "
+                                 f"feature filter and the decision): give it once under '/**' (got {given})")
 
 
 def _own_spec(own: Mapping[str, Mapping[str, ParamSpec]], node: str, key: str) -> ParamSpec | None:

@@ -4,8 +4,10 @@ Each feature (sigma, gamma) has its own constant-rate Kalman filter with state [
 Two filters run side by side on the same frames: a responsive one (``process_noise``) whose
 features and rates feed the controller, and a slow one (``decision_process_noise``) whose rates
 feed Algorithms 1-2. The estimate is ``ready`` for the decision once the slow filter's rate
-standard deviation is at most ``ready_rate_std_radps`` (the paper's expected rate uncertainty
-vs_sdot, so eta = vs_s * vs_sdot means what the paper assumes) and ``min_frames`` have been fused.
+standard deviation is at most ``ready_rate_std_radps`` (the parameter ``rate_bound_radps``: the paper's
+expected rate uncertainty vs_sdot, the very value the decision's eta = vs_s * vs_sdot uses, so eta means
+what the paper assumes) and ``min_frames`` have been fused; the measurement noise std is
+``feature_bound_rad`` (vs_s), the decision's too.
 Innovations use the wrapped difference, so gamma crossing +-pi does not produce a rate spike;
 sigma is kept in [0, pi]. Frames may be missing: the filter predicts over the real elapsed
 time, and a gap longer than ``max_gap_s`` restarts it.
@@ -39,12 +41,12 @@ class RateFilterConfig:
     def from_params(cls, p: Mapping[str, Any]) -> RateFilterConfig:
         """From ``load_params()["feature_ingest"]``."""
         return cls(
-            measurement_std_rad=float(p["feature_noise_std_rad"]),
+            measurement_std_rad=float(p["feature_bound_rad"]),
             process_noise=float(p["rate_process_noise"]),
             max_gap_s=float(p["max_frame_gap_s"]),
             min_frames=int(p["min_frames_for_rate"]),
             decision_process_noise=float(p["decision_process_noise"]),
-            ready_rate_std_radps=float(p["ready_rate_std_radps"]),
+            ready_rate_std_radps=float(p["rate_bound_radps"]),
         )
 
 

@@ -51,7 +51,7 @@ from rclpy.utilities import try_shutdown
 
 from spiral_avoid.core.errors import ParameterError, SpiralAvoidError
 from spiral_avoid.core.local_params import LOCAL_SCHEMA, RUNTIME
-from spiral_avoid.core.params import COMMON, SCHEMA, ParamSpec, cross_check, load_params, validate_value
+from spiral_avoid.core.params import COMMON, SCHEMA, ParamSpec, cross_check, load_params, removed_hint, validate_value
 from spiral_avoid.nodes import realtime
 from spiral_avoid.nodes.realtime import RealtimeResult
 
@@ -124,8 +124,9 @@ def check_known_overrides(node: Node, section: str) -> None:
 
 
 def _unknown_message(name: str, unknown: list[str]) -> str:
+    hints = "".join(removed_hint(k) for k in unknown)
     return (f"{name}: unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} "
-            "(given by --params-file or -p; the node declares no such parameter)")
+            f"(given by --params-file or -p; the node declares no such parameter){hints}")
 
 
 def check_rules(where: str, values: Mapping[str, Any]) -> None:
