@@ -33,8 +33,6 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -45,6 +43,7 @@ from typing import Any
 from spiral_avoid.bags.offline import Inputs, ReplayInputError, stamp_ns
 from spiral_avoid.bags.reader import Bag
 from spiral_avoid.bags.report import Outputs
+from spiral_avoid.launcher.processes import Child, start_child, stop_children
 from spiral_avoid.nodes import topics
 
 NODE_MODULES = ("feature_ingest", "avoidance_decision", "vpc_controller", "resolution_supervisor")
@@ -77,12 +76,14 @@ class GraphResult:
     last second; the nodes are fresh for each replay, so the count is this replay's)."""
 
 
-def start_node_processes(*, overtaking: bool | None, params_files: Sequence[str] = ()) -> list[subprocess.Popen[bytes]]:
+def start_node_processes(*, overtaking: bool | None, params_files: Sequence[str] = ()) -> list[Child]:
     """Start the four avoidance nodes (``use_sim_time``) as child processes; stdout/stderr discarded.
 
-    ``overtaking`` True or False is avoidance_decision's manual override; None leaves it to the image cue.
+    Started by the launcher's process launcher (:func:`spiral_avoid.launcher.processes.start_child`): each in
+    its own session with ``PR_SET_PDEATHSIG``, so none outlives this process. ``overtaking`` True or False is
+    avoidance_decision's manual override; None leaves it to the image cue.
     """
-    procs: list[subprocess.Popen[bytes]] = []
+    procs: list[Child] = []
     for name in NODE_MODULES:
         ros_args = ["--ros-args", "-p", "use_sim_time:=true"]
         for f in params_files:
@@ -91,25 +92,15 @@ def start_node_processes(*, overtaking: bool | None, params_files: Sequence[str]
             ros_args += ["-p", "overtaking_override:=true", "-p", f"overtaking:={str(overtaking).lower()}"]
         if name == "resolution_supervisor":
             ros_args += ["-p", f"vpc_output_wait_s:={SUPERVISOR_WAIT_S}"]
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", f"spiral_avoid.nodes.{name}", *ros_args],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ),
-        ))
+        procs.append(start_child(name, [sys.executable, "-m", f"spiral_avoid.nodes.{name}", *ros_args],
+                                 env=dict(os.environ), log_path=None))
     return procs
 
 
-def stop_node_processes(procs: Sequence[subprocess.Popen[bytes]], *, timeout_s: float = 5.0) -> None:
-    """SIGINT each child, then SIGKILL the ones still running after ``timeout_s``."""
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-    deadline = time.monotonic() + timeout_s
-    for p in procs:
-        try:
-            p.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+def stop_node_processes(procs: Sequence[Child], *, timeout_s: float = 5.0) -> None:
+    """The launcher's stop sequence (:func:`spiral_avoid.launcher.processes.stop_children`): SIGCONT, SIGINT to
+    each child's process group, up to ``timeout_s`` (wall s), then SIGTERM, then SIGKILL."""
+    stop_children(procs, grace_s=timeout_s)
 
 
 def _decision_dict(msg: Any) -> dict[str, Any]:
@@ -268,7 +259,7 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
                 break
             for p in procs:
                 if p.poll() is not None:
-                    raise ReplayInputError(f"a node started for the replay exited with status {p.returncode}")
+                    raise ReplayInputError(f"a node started for the replay exited with status {p.exit_code}")
             if time.monotonic() > deadline:
                 raise ReplayInputError(
                     f"no running avoidance graph after {discovery_timeout_s:g} s (missing: {', '.join(missing)}); "
