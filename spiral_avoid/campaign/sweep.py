@@ -47,7 +47,15 @@ from spiral_avoid.campaign.report import TYPE_KEYS, write_summary
 from spiral_avoid.campaign.stats import wilson
 from spiral_avoid.core.decision import DecisionConfig
 from spiral_avoid.core.errors import SpiralAvoidError
-from spiral_avoid.core.params import COMMON, ONE_VALUE_KEYS, ParamSpec, ParamValue, load_params, spec_for, validate_value
+from spiral_avoid.core.params import (
+    COMMON,
+    ONE_VALUE_KEYS,
+    ParamSpec,
+    ParamValue,
+    load_params,
+    spec_for,
+    validate_value,
+)
 from spiral_avoid.core.rates import RateFilterConfig
 from spiral_avoid.core.supervisor import SupervisorConfig
 from spiral_avoid.core.vpc_model import VPCConfig
