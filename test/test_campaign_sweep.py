@@ -35,7 +35,7 @@ SWEEP = ["--sweep", "epsilon=0.15,0.3"]
 @pytest.mark.parametrize(
     ("texts", "expected"),
     [
-        (["eta=0.0004,0.0016"], [("eta", RATE_BOUND, (0.0004, 0.0016))]),
+        (["eta=0.0032,0.0016"], [("eta", RATE_BOUND, (0.0032, 0.0016))]),
         (["epsilon=0.05, 0.15"], [("epsilon", EPSILON_KEY, (0.05, 0.15))]),
         (["resolution_supervisor.epsilon=0.1"], [("epsilon", EPSILON_KEY, (0.1,))]),
         (["resolution_supervisor.lambda=0.05,0.1"],
@@ -97,25 +97,25 @@ def test_string_parameters_can_be_swept(params: Params, monkeypatch: pytest.Monk
 
 def test_eta_maps_to_rate_bound_exactly(params: Params) -> None:
     fb = params["avoidance_decision"]["feature_bound_rad"]
-    settings = build_settings(parse_grid(["eta=0.0004,0.0064"], params), params, None)
-    assert [s.params["avoidance_decision"]["rate_bound_radps"] for s in settings[:2]] == [0.0004 / fb, 0.0064 / fb]
+    settings = build_settings(parse_grid(["eta=0.0032,0.0064"], params), params, None)
+    assert [s.params["avoidance_decision"]["rate_bound_radps"] for s in settings[:2]] == [0.0032 / fb, 0.0064 / fb]
     assert all(s.params["avoidance_decision"]["feature_bound_rad"] == fb for s in settings)
     # vs_sdot is one value for every node (the feature filter's readiness too): set in every section
     assert [s.overrides for s in settings[:2]] == [
-        {section: {"rate_bound_radps": 0.0004 / fb} for section in params},
+        {section: {"rate_bound_radps": 0.0032 / fb} for section in params},
         {section: {"rate_bound_radps": 0.0064 / fb} for section in params},
     ]
-    assert all(s.params[section]["rate_bound_radps"] == 0.0004 / fb for section in params for s in settings[:1])
+    assert all(s.params[section]["rate_bound_radps"] == 0.0032 / fb for section in params for s in settings[:1])
     # with feature_bound_rad swept too, each setting divides by its own feature bound
-    both = build_settings(parse_grid(["avoidance_decision.feature_bound_rad=0.02,0.05", "eta=0.001"], params),
+    both = build_settings(parse_grid(["avoidance_decision.feature_bound_rad=0.02,0.05", "eta=0.004"], params),
                           params, None)
-    assert [s.params["avoidance_decision"]["rate_bound_radps"] for s in both[:2]] == [0.001 / 0.02, 0.001 / 0.05]
+    assert [s.params["avoidance_decision"]["rate_bound_radps"] for s in both[:2]] == [0.004 / 0.02, 0.004 / 0.05]
     with pytest.raises(SpiralAvoidError, match="rate_bound_radps"):  # 0.5 / 0.04 rad/s is out of range
         build_settings(parse_grid(["eta=0.5"], params), params, None)
 
 
 def test_paper_setting_is_always_reported(params: Params) -> None:
-    grid = build_settings(parse_grid(["eta=0.0004,0.0016", "epsilon=0.15,0.3"], params), params, None)
+    grid = build_settings(parse_grid(["eta=0.0032,0.0016", "epsilon=0.15,0.3"], params), params, None)
     assert len(grid) == 4 and [s.paper for s in grid] == [False, False, True, False]
     assert grid[2].overrides == {} and grid[2].in_grid  # the loaded parameters are the paper's
     extra = build_settings(parse_grid(["epsilon=0.05,0.3"], params), params, None)
@@ -125,7 +125,7 @@ def test_paper_setting_is_always_reported(params: Params) -> None:
 
 def test_baseline_is_planned_once_unless_a_key_can_change_it(params: Params) -> None:
     encs = generate_campaign("paper", 2, 1)
-    thresholds = build_settings(parse_grid(["eta=0.0004,0.0016", "epsilon=0.15,0.3"], params), params, None)
+    thresholds = build_settings(parse_grid(["eta=0.0032,0.0016", "epsilon=0.15,0.3"], params), params, None)
     plan = plan_jobs(encs, thresholds, baseline=True)
     assert len(plan.jobs) == 4 * 2 + 2 and plan.baselines == [{}] and plan.baseline_of == [0, 0, 0, 0]
     assert [j[1] for j in plan.jobs] == [True] * 8 + [False] * 2
@@ -233,3 +233,29 @@ def test_operating_curve_plot_and_front(tmp_path: Path) -> None:
     path = plot_operating_curve({"all": pts, "collision": pts[:2]}, tmp_path / "oc.png",
                                 baseline={"all": 0.35, "collision": 0.95}, title="t")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("axes", [
+    ["eta=0.0016", "feature_ingest.rate_bound_radps=0.05"],  # eta sets vs_sdot, named here by another node
+    ["avoidance_decision.rate_bound_radps=0.05", "feature_ingest.rate_bound_radps=0.02"],
+    ["vpc_controller.feature_bound_rad=0.05", "feature_ingest.feature_bound_rad=0.02"],
+])
+def test_a_common_key_is_one_parameter_whichever_node_names_it(params: Params, axes: list[str]) -> None:
+    with pytest.raises(SpiralAvoidError, match="swept more than once"):
+        parse_grid(axes, params)
+
+
+def test_eta_divides_by_the_swept_vs_s_whichever_node_names_it(params: Params) -> None:
+    both = build_settings(parse_grid(["feature_ingest.feature_bound_rad=0.02,0.05", "eta=0.004"], params),
+                          params, None)
+    for s, fb in zip(both[:2], (0.02, 0.05), strict=True):
+        assert {sec["feature_bound_rad"] for sec in s.params.values()} == {fb}
+        assert {sec["rate_bound_radps"] for sec in s.params.values()} == {0.004 / fb}
+        assert s.eta == pytest.approx(0.004, rel=1e-12)
+
+
+def test_an_eta_the_feature_filter_can_never_reach_is_refused_before_anything_flies(params: Params) -> None:
+    """vs_sdot = eta / vs_s is also the filter's readiness: 0.0004 / 0.04 = 0.01 rad/s lies below the 0.029
+    rad/s its decision-rate std settles at, so no decision would ever be taken (every intruder flown into)."""
+    with pytest.raises(SpiralAvoidError, match=r"eta=0.0004.*settles at 0.02909 rad/s"):
+        build_settings(parse_grid(["eta=0.0004,0.0016"], params), params, None)

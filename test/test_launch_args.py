@@ -62,6 +62,13 @@ FILE_CASES: dict[str, tuple[Callable[[Path], Path], str]] = {
     "bridge-thrust-min>max": (with_value("mavlink_bridge", "thrust_min_n", 8.0), f"mavlink_bridge: {MIN_MAX}"),
     "sim-thrust-max<min": (with_value("quadrotor_sim", "thrust_max_n", 5.0), f"quadrotor_sim: {MIN_MAX}"),
     "sigma-bounds": (with_value("vpc_controller", "sigma_min_rad", 3.0), "sigma_min_rad"),
+    # the supervisor's copy of the VPC's bounds follows the package file unless set: a VPC section alone
+    # widened would make the supervisor refuse every command beyond its own bounds
+    "vpc-bounds-differ": (with_value("vpc_controller", "thrust_max_n", 7.5),
+                          "resolution_supervisor: its copy of the VPC's parameters differs from vpc_controller's "
+                          "(thrust_max_n 7.0 vs 7.5)"),
+    "vs-sdot-per-node": (with_value("feature_ingest", "rate_bound_radps", 0.05),
+                         "'rate_bound_radps' must be the same for every node"),
     "guard": (with_value("resolution_supervisor", "guard_enabled", True), "guard_enabled"),
     "overtaking-cue": (with_value("avoidance_decision", "overtaking_cue", "bogus"), "overtaking_cue"),
     "bridge-port": (with_value("mavlink_bridge", "listen_port", 70000), "listen_port"),

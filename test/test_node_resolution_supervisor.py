@@ -44,9 +44,9 @@ class Rig:
         self.modes: list[String] = h.collect(topics.MODE, String)
         self.names = vpc_output_names(10)
 
-    def publish_vpc(self, t: float, j_s: float, *, fallback: bool = False) -> None:
+    def publish_vpc(self, t: float, j_s: float, *, fallback: bool = False, thrust: float = VPC_THRUST) -> None:
         msg = joint_state(
-            t, self.names, [VPC_THRUST, VPC_YAW_RATE, j_s, *([PSI_KD] * 11)], frame_id="fallback" if fallback else ""
+            t, self.names, [thrust, VPC_YAW_RATE, j_s, *([PSI_KD] * 11)], frame_id="fallback" if fallback else ""
         )
         self.h.publisher(topics.VPC_OUTPUT, JointState).publish(msg)
         out = self.node
@@ -170,6 +170,35 @@ def test_stale_vpc_output_while_avoiding_gives_regular_setpoint_and_late_mode_su
         late_modes = h.collect(topics.MODE, String, node=late)
         assert h.spin_until(lambda: len(late_modes) == 1)
         assert late_modes[0].data == "avoiding"
+
+
+def test_a_vpc_command_outside_the_bounds_is_not_flown_and_is_reported() -> None:
+    """As in-process (core.supervisor): regular control for that step, never a clamped VPC command; the
+    stamped /supervisor/state gives each step's mode and J_psi*."""
+    with Harness() as h:
+        rig = Rig(h)
+        node = rig.node
+        states: list[JointState] = h.collect(topics.SUPERVISOR_STATE, JointState)
+        k_d = 300
+        h.set_time((k_d - 1) * T_S, wait_for=[node])
+        h.publish_reference(k_d * T_S, 1.0, math.pi / 2, PSI_KD)
+        assert h.spin_until(lambda: node.reference is not None)
+        assert rig.tick(k_d, 3.0).header.frame_id == "vpc"
+        t = (k_d + 1) * T_S
+        h.publish_velocity(t, z_dot=0.0)
+        h.publish_attitude(t, yaw=PSI_KD)
+        rig.publish_vpc(t, 3.0, thrust=node.cfg.thrust_max_n + 0.5)
+        h.set_time(t, wait_for=[node])
+        assert h.spin_until(lambda: any(stamp_s(m.header.stamp) == pytest.approx(t) for m in rig.setpoints))
+        sp = next(m for m in rig.setpoints if stamp_s(m.header.stamp) == pytest.approx(t))
+        assert sp.header.frame_id == "regular" and sp.position[0] <= node.cfg.thrust_max_n
+        assert node.health.counters.get("dropped_vpc_command_out_of_bounds") == 1
+        assert rig.tick(k_d + 2, 3.0).header.frame_id == "vpc"  # a command within the bounds flies again
+        assert h.spin_until(lambda: len(states) >= 3)
+        by_step = {int(m.position[0]): m for m in states}
+        assert by_step[k_d].header.frame_id == "avoiding" and list(by_step[k_d].name) == ["step", "j_psi"]
+        assert by_step[k_d].position[1] == pytest.approx(3.0)  # J_psi* = J_s* with the headings at psi_kd
+        assert all(stamp_s(m.header.stamp) == pytest.approx(int(m.position[0]) * T_S) for m in states)
 
 
 def test_while_avoiding_a_step_waits_for_the_vpc_output_of_the_same_step() -> None:

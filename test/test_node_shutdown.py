@@ -55,7 +55,18 @@ CHILD = textwrap.dedent("""
                 os.kill(os.getpid(), signal.SIGINT)
                 while True:
                     time.sleep(0.05)
+            if MODE == "cleanup":  # the stop: rclpy shuts down, then destroy_node runs (below)
+                os.kill(os.getpid(), signal.SIGINT)
+                return
             raise AssertionError(MODE)
+
+        def destroy_node(self):
+            if MODE == "cleanup":  # signals during the clean-up (a launcher's SIGTERM) do not cut it short
+                os.kill(os.getpid(), signal.SIGTERM)
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.2)
+                print("destroyed", flush=True)
+            super().destroy_node()
 
     sys.exit(run_node(Faulty, argv=[]))
 """)
@@ -72,6 +83,12 @@ def test_a_signal_is_a_clean_stop(mode: str) -> None:
     r = run_child(mode)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr, r.stderr
+
+
+def test_signals_during_the_clean_up_are_recorded_not_raised() -> None:
+    r = run_child("cleanup")
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr and r.stdout.count("destroyed") == 1, r.stdout + r.stderr
 
 
 def test_the_callback_the_signal_lands_in_runs_to_its_end() -> None:

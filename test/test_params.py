@@ -83,6 +83,7 @@ def test_overrides_are_validated(params: dict[str, dict[str, Any]]) -> None:
         ({"quadrotor_sim": {"t_cpa_min_s": 60.0}}, "t_cpa_min_s <= t_cpa_max_s"),
         ({"quadrotor_sim": {"r0_min_m": 40.0}}, "r0_min_m < r0_max_m"),
         ({"quadrotor_sim": {"miss_distance_min_m": 9.0}}, "miss_distance_min_m <= miss_distance_max_m"),
+        ({"feature_ingest": {"rate_bound_radps": 0.02}}, "rate_bound_radps > the decision-rate std the feature filter"),
     ],
 )
 def test_rules_between_parameters_are_checked_on_load(overrides: dict[str, dict[str, Any]], rule: str) -> None:

@@ -133,6 +133,8 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
     from std_msgs.msg import Float64, String
 
     from spiral_avoid.bags.schemas import msg_class
+    from spiral_avoid.core.errors import InvalidInputError
+    from spiral_avoid.nodes.messages import parse_supervisor_state
     from spiral_avoid.nodes.stamps import time_msg
 
     if not rate > 0.0 or not math.isfinite(rate):
@@ -191,11 +193,17 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
 
         def on_mode(msg: String) -> None:
             keep(topics.MODE.root_name, msg, False)
+
+        def on_state(msg: JointState) -> None:  # mode changes and k_s on their own step (the state is stamped)
+            keep(topics.SUPERVISOR_STATE.root_name, msg, True)
+            try:
+                _, k, mode, _ = parse_supervisor_state(msg)
+            except InvalidInputError:
+                return
             with lock:
-                k = round(state["clock_ns"] / (dt * 1e9))
-                if not out.mode_changes or out.mode_changes[-1][1] != msg.data:
-                    out.mode_changes.append((k, msg.data))
-                if msg.data == "resolved" and out.k_s is None:
+                if not out.mode_changes or out.mode_changes[-1][1] != mode.value:
+                    out.mode_changes.append((k, mode.value))
+                if mode.value == "resolved" and out.k_s is None:
                     out.k_s = k
 
         def on_setpoint(msg: JointState) -> None:
@@ -231,7 +239,7 @@ def replay_graph(inputs: Inputs, bag: Bag, *, dt: float, rate: float = 1.0, star
             (JointState, topics.FEATURES, on_features), (JointState, topics.REFERENCE, on_reference),
             (DiagnosticStatus, topics.DECISION, on_decision), (String, topics.MODE, on_mode),
             (JointState, topics.SETPOINT, on_setpoint), (Float64, topics.J_PSI, on_j_psi),
-            (JointState, topics.VPC_OUTPUT, on_vpc_output),
+            (JointState, topics.VPC_OUTPUT, on_vpc_output), (JointState, topics.SUPERVISOR_STATE, on_state),
             (DiagnosticArray, topics.DIAGNOSTICS, on_diagnostics),
         )
         for cls, t, cb in subs:

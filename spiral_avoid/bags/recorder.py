@@ -305,7 +305,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         deadline = time.monotonic() + args.duration if args.duration > 0 else None
-        while ok():
+        while ok() and not STOP.requested:  # a signal before rclpy's handler was there stops it too
             try:
                 executor.spin_once(timeout_sec=0.1)
             except (KeyboardInterrupt, ExternalShutdownException, BagWriteError):
@@ -322,6 +322,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         status = 2
     finally:
+        STOP.cleaning_up()  # no second signal cuts the bag's closing short
         try:
             writer.close()
         except (BagWriteError, OSError) as exc:

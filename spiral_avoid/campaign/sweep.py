@@ -98,7 +98,7 @@ SWEEP_HELP = (
     "section.key of the parameters, e.g. resolution_supervisor.lambda=0.05,0.1. The paper setting "
     "(eta=0.0016, epsilon=0.15) is always reported, flown as an extra setting if the grid lacks it; "
     "the no-avoidance baseline is flown once. Writes sweep.csv, sweep.json and operating_curve.png "
-    "(--plots 0: no plot) to --out. Example: --sweep eta=0.0004,0.0016,0.0064 --sweep epsilon=0.05,0.15,0.3"
+    "(--plots 0: no plot) to --out. Example: --sweep eta=0.0016,0.0032,0.0064 --sweep epsilon=0.05,0.15,0.3"
 )
 
 
@@ -159,6 +159,8 @@ def _target(name: str, params: Params) -> tuple[str, str]:
         )
     if section == "quadrotor_sim" and key in ENCOUNTER_KEYS:
         raise SpiralAvoidError(f"--sweep: '{name}' only shapes the generated encounters, which a sweep keeps fixed")
+    if key in COMMON:  # one value for every node: whichever section names it, it is the same parameter
+        return DECISION, key
     return section, key
 
 

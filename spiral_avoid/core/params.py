@@ -17,6 +17,7 @@ from typing import Any
 import yaml
 
 from spiral_avoid.core.errors import ParameterError
+from spiral_avoid.core.rates import steady_rate_std
 
 ParamValue = bool | int | float | str | list[float]
 
@@ -188,6 +189,8 @@ class CrossCheck:
     keys: tuple[str, ...]
     holds: Callable[..., bool]
     rule: str
+    explain: Callable[..., str] | None = None
+    """Optional: the values' consequence in words, appended to the refusal."""
 
 
 CROSS_CHECKS: tuple[CrossCheck, ...] = (
@@ -201,6 +204,12 @@ CROSS_CHECKS: tuple[CrossCheck, ...] = (
     CrossCheck(("r0_min_m", "r0_max_m"), lambda lo, hi: lo < hi, "r0_min_m < r0_max_m"),
     CrossCheck(("miss_distance_min_m", "miss_distance_max_m"), lambda lo, hi: lo <= hi,
                "miss_distance_min_m <= miss_distance_max_m"),
+    CrossCheck(("rate_bound_radps", "feature_bound_rad", "decision_process_noise", "image_period_s"),
+               lambda rb, fb, q, ti: rb > steady_rate_std(fb, q, ti),
+               "rate_bound_radps > the decision-rate std the feature filter settles at with feature_bound_rad, "
+               "decision_process_noise and image_period_s",
+               lambda rb, fb, q, ti: f"it settles at {steady_rate_std(fb, q, ti):.4g} rad/s, so it would never be "
+               "ready and the decision never taken"),
 )
 """Rules between parameters that each value's own range cannot express. Checked by :func:`load_params`
 on every node section and by each node executable on the values it declared, before it starts."""
@@ -219,7 +228,8 @@ def cross_check(where: str, values: Mapping[str, Any]) -> None:
             continue
         if not ok:
             given = ", ".join(f"{k}={v!r}" for k, v in zip(check.keys, args, strict=True))
-            raise ParameterError(f"{where}: parameters must satisfy {check.rule} (got {given})")
+            why = f": {check.explain(*args)}" if check.explain is not None else ""
+            raise ParameterError(f"{where}: parameters must satisfy {check.rule} (got {given}){why}")
 
 
 DEFAULT_PARAMS_DIR = Path(__file__).resolve().parents[2] / "params"

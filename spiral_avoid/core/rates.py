@@ -116,6 +116,22 @@ class ConstantRateKF:
         return (wrap(x) if self.wrapped else x), self.v
 
 
+def steady_rate_std(measurement_std_rad: float, process_noise: float, frame_period_s: float) -> float:
+    """The rate standard deviation (rad/s) a :class:`ConstantRateKF` settles at with frames every
+    ``frame_period_s`` (s): the lowest the readiness test can ever see. A ``ready_rate_std_radps`` at or
+    below it is never reached, so the decision would never be taken."""
+    kf = ConstantRateKF(False, measurement_std_rad**2, process_noise)
+    kf.start(0.0)
+    prev = math.inf
+    for _ in range(100_000):
+        kf.predict(frame_period_s)
+        kf.update(0.0)
+        if abs(kf.p11 - prev) <= 1e-15 * max(1.0, kf.p11):
+            break
+        prev = kf.p11
+    return math.sqrt(kf.p11)
+
+
 class FeatureRateFilter:
     """Filters de-rotated features arriving at the image rate; call :meth:`update` per frame."""
 

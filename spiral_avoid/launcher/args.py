@@ -250,11 +250,24 @@ def check_graph_config(cfg: GraphConfig) -> None:
         cross_check(node, view)
     for node in bounds:
         _rule(node, functools.partial(VPCConfig.from_params, bounds[node]))
+    _check_same_vpc_bounds(vpc, bounds[SUPERVISOR])
     _rule(SUPERVISOR, lambda: SupervisorConfig.from_params(sup, bounds[SUPERVISOR]))
     _check_signing(cfg, eff)
     simp = eff[SIM]
     _rule(SIM, lambda: (PlantConfig.from_params(simp), CameraConfig.from_params(simp),
                         EncounterConfig.from_params(simp), Encounter.from_json(str(simp["encounter_json"]))))
+
+
+def _check_same_vpc_bounds(vpc: Mapping[str, Any], sup: Mapping[str, Any]) -> None:
+    """The supervisor's copy of the VPC's Q and command bounds is the VPC's: it never flies a command
+    outside its own bounds and takes L = max Q for J_psi*, so a difference would silently turn VPC
+    commands into regular control (the in-process runs read one section)."""
+    differ = [f"{k} {sup[k]!r} vs {vpc[k]!r}" for k in SUPERVISOR_VPC_KEYS if sup[k] != vpc[k]]
+    if differ:
+        raise ParameterError(
+            f"{SUPERVISOR}: its copy of the VPC's parameters differs from vpc_controller's ({', '.join(differ)}): "
+            f"set {', '.join(SUPERVISOR_VPC_KEYS)} the same in both sections"
+        )
 
 
 def build_parser(description: str) -> argparse.ArgumentParser:

@@ -200,9 +200,8 @@ class AvoidanceDecisionNode(Node):
 
     def on_attitude(self, msg: Imu) -> None:
         """Store a checked attitude sample."""
-        a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
+        a = self.health.store("attitude", parse_attitude, msg, self.attitudes)
         if a is not None:
-            self.attitudes.add(a.t, a)
             self.health.count("attitudes_received")
 
     def on_velocity(self, msg: TwistStamped) -> None:

@@ -239,14 +239,21 @@ class StopSignals:
     a message conversion (a ``RuntimeError`` out of pybind11), or in a callback between a publish and
     its bookkeeping. Installed *before* ``rclpy.init``, these handlers only record the signal; rclpy's
     own handler, which chains to them, still shuts the context down from its signal thread, so
-    ``spin`` ends with ``ExternalShutdownException`` at a clean point. A second signal while the stop
-    is under way raises ``KeyboardInterrupt`` as before, so a stuck shutdown can still be broken.
+    ``spin`` ends with ``ExternalShutdownException`` at a clean point. A second signal while the node
+    still runs raises ``KeyboardInterrupt`` as before, so a stuck stop can still be broken; once the
+    clean-up has begun (:meth:`cleaning_up`: destroying the node, closing a bag) signals are only
+    recorded, so no exception cuts the clean-up short (SIGKILL remains the hard stop).
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self) -> None:
         self.received: list[int] = []
+        self._cleaning = False
+
+    def cleaning_up(self) -> None:
+        """From now on a signal is recorded, never raised (the clean-up runs to its end)."""
+        self._cleaning = True
 
     def install(self) -> StopSignals:
         """Take over SIGINT and SIGTERM in this (main) thread; a no-op elsewhere (signals belong to it)."""
@@ -257,7 +264,7 @@ class StopSignals:
 
     def _handle(self, signum: int, _frame: object) -> None:
         self.received.append(signum)
-        if len(self.received) > 1:
+        if len(self.received) > 1 and not self._cleaning:
             raise KeyboardInterrupt
 
     @property
@@ -453,9 +460,11 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
             check_overrides(node)
             schedule_node(node)
         except START_ERRORS as exc:
+            if STOP.requested or not rclpy.utilities.ok():  # stopped while the node was being built
+                return 0
             return refuse(name, str(exc))
         except Exception:
-            if not rclpy.utilities.ok():  # interrupted while the node was being built
+            if STOP.requested or not rclpy.utilities.ok():  # stopped while the node was being built
                 return 0
             raise
         # Everything built so far lives as long as the node: out of the collector's way, so that a
@@ -478,6 +487,7 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        STOP.cleaning_up()
         if node is not None:
             loop = getattr(getattr(node, "health", None), "loop", None)
             node.destroy_node()  # stops the node's own threads first (the sim's loop ticks until then)

@@ -59,6 +59,7 @@ from spiral_avoid.nodes.common import (
     ROS_ARGS,
     SHUTDOWN_AFTER_SIGNAL_S,
     START_ERRORS,
+    STOP,
     NodeConfigError,
     check_overrides,
     init_ros,
@@ -213,11 +214,13 @@ def run_container(argv: Sequence[str] | None = None) -> int:
                 build_node(building, nodes)
             apply_group_priority(nodes)
         except START_ERRORS as exc:
+            if STOP.requested or not rclpy.utilities.ok():  # stopped while a node was being built
+                return 0
             return refuse(building, str(exc))
         except (KeyboardInterrupt, ExternalShutdownException):
             return 0
         except Exception:
-            if not rclpy.utilities.ok():  # interrupted while a node was being built
+            if STOP.requested or not rclpy.utilities.ok():  # stopped while a node was being built
                 return 0
             raise
         gc.collect()
@@ -229,6 +232,7 @@ def run_container(argv: Sequence[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
     finally:
+        STOP.cleaning_up()
         destroy(nodes)
         try_shutdown()
 

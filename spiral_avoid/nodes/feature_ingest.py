@@ -152,9 +152,8 @@ class FeatureIngestNode(Node):
 
     def on_attitude(self, msg: Imu) -> None:
         """Store a checked attitude sample."""
-        a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
+        a = self.health.store("attitude", parse_attitude, msg, self.attitudes)
         if a is not None:
-            self.attitudes.add(a.t, a)
             self.health.count("attitudes_received")
             waiting = self._waiting
             if waiting is not None and a.t >= waiting[0] - SNAP_S:

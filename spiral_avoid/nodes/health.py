@@ -7,7 +7,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock
@@ -15,12 +15,21 @@ from rclpy.clock_type import ClockType
 from rclpy.node import Node
 
 from spiral_avoid.core.errors import InvalidInputError
+from spiral_avoid.core.history import StampedHistory
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.loop_timing import LoopTiming
 from spiral_avoid.nodes.naming import node_status_name
 from spiral_avoid.nodes.stamps import now_s
 
 _T = TypeVar("_T")
+
+
+class _Stamped(Protocol):
+    @property
+    def t(self) -> float: ...
+
+
+_S = TypeVar("_S", bound=_Stamped)
 
 
 
@@ -95,6 +104,13 @@ class NodeHealth:
             self.reject(name, str(exc))
             return None
         self.seen(name, stamp_of(value))
+        return value
+
+    def store(self, name: str, parse: Callable[[Any], _S], msg: Any, history: StampedHistory[_S]) -> _S | None:
+        """:meth:`accept` a stamped record of input ``name`` and add it to ``history`` by its stamp ``t``."""
+        value = self.accept(name, parse, msg, lambda v: v.t)
+        if value is not None:
+            history.add(value.t, value)
         return value
 
     def seen(self, name: str, stamp_s: float) -> None:

@@ -65,8 +65,9 @@ autopilot fails safe (PX4's offboard-loss failsafe).
 
 The VPC's Q (for L = max Q), thrust bounds and yaw-rate command bound are declared here too, with
 the ``vpc_controller`` defaults, so one parameter file configures both. A VPC command outside those
-bounds is never flown: that step is regular control (counted as ``vpc_commands_out_of_bounds``), the
-rule of the in-process runs too; the step itself is :class:`~spiral_avoid.core.supervisor_stage.SupervisorStage`'s.
+bounds is never flown: that step is regular control (``dropped_vpc_command_out_of_bounds``, a throttled
+warning), the rule of the in-process runs too (the launcher refuses a file whose supervisor and VPC sections
+disagree on them); the step itself is :class:`~spiral_avoid.core.supervisor_stage.SupervisorStage`'s.
 
 Guarded mode (``guard_*`` keys, beyond the paper, :mod:`spiral_avoid.core.guard`) runs in-process
 only for now (campaign, demo, replay): the node declares its keys like every other of the section
@@ -327,15 +328,11 @@ class ResolutionSupervisorNode(Node):
 
     def on_attitude(self, msg: Imu) -> None:
         """Store the latest attitude (heading for regular control's heading hold)."""
-        a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
-        if a is not None:
-            self.attitude_history.add(a.t, a)
+        self.health.store("attitude", parse_attitude, msg, self.attitude_history)
 
     def on_velocity(self, msg: TwistStamped) -> None:
         """Store the latest vertical speed."""
-        v = self.health.accept("velocity", parse_velocity, msg, lambda v: v.t)
-        if v is not None:
-            self.velocity_history.add(v.t, v)
+        self.health.store("velocity", parse_velocity, msg, self.velocity_history)
 
     def on_diagnostics(self, msg: DiagnosticArray) -> None:
         """A watched node's report: its heartbeat (wall clock)."""
@@ -464,7 +461,7 @@ class ResolutionSupervisorNode(Node):
         if st.note:
             self.health.info(last_note=st.note)
             if st.note.startswith(OUT_OF_BOUNDS_NOTE):
-                self.health.count("vpc_commands_out_of_bounds")
+                self.health.drop("vpc_command_out_of_bounds", f"t={now:.3f} s: {st.note}")
         self._publish_setpoint(now, st.thrust_n, st.yaw_rate_cmd_radps, st.source,
                                fallback_reason=st.regular_while_avoiding)
         if math.isfinite(st.j_psi):

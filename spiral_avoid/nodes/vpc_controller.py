@@ -178,22 +178,16 @@ class VPCControllerNode(Node):
 
     def on_features(self, msg: JointState) -> None:
         """Store the features by their frame's stamp."""
-        f = self.health.accept("features", parse_features, msg, lambda v: v.t)
-        if f is not None:
-            self.feature_history.add(f.t, f)
+        self.health.store("features", parse_features, msg, self.feature_history)
 
     def on_attitude(self, msg: Imu) -> None:
         """Store the attitude (heading and yaw rate) by stamp."""
-        a = self.health.accept("attitude", parse_attitude, msg, lambda v: v.t)
-        if a is not None:
-            self.attitude_history.add(a.t, a)
+        if self.health.store("attitude", parse_attitude, msg, self.attitude_history) is not None:
             self.health.count("attitudes_received")
 
     def on_velocity(self, msg: TwistStamped) -> None:
         """Store the vertical speed by stamp."""
-        v = self.health.accept("velocity", parse_velocity, msg, lambda v: v.t)
-        if v is not None:
-            self.velocity_history.add(v.t, v)
+        self.health.store("velocity", parse_velocity, msg, self.velocity_history)
 
     # --- control ---------------------------------------------------------------------------------
 
