@@ -8,8 +8,8 @@ through 70, 80, ..., 120 deg (a new reference every ``--segment`` steps, so the 
 and steady tracking). At every step both controllers solve at the same state, each warm-started from
 its own previous solution; only the project's VPC drives the loop. Wall time is measured around the
 Python ``step()`` call of each; the statistics are over the warm-started steps 1..N-1 (step 0, the
-cold start, is reported separately). Targets: VPC p99 <= 1 ms, VPC median >= 5x faster than IPOPT's, and
-J_s* within 1e-3 relative of IPOPT's wherever both converged. Exit status 0 when all targets pass,
+cold start, is reported separately). Targets (issue 10): VPC p99 <= 0.3 ms, VPC median >= 10x faster than
+IPOPT's, and J_s* within 1e-3 relative of IPOPT's wherever both converged. Exit status 0 when all targets pass,
 1 otherwise.
 """
 
@@ -31,8 +31,8 @@ from spiral_avoid.core.params import load_params
 from spiral_avoid.core.vpc import SphericalVPC
 from spiral_avoid.core.vpc_model import VPCConfig, vpc_step
 
-P99_TARGET_MS = 1.0
-SPEEDUP_TARGET = 5.0
+P99_TARGET_MS = 0.3
+SPEEDUP_TARGET = 10.0
 COST_REL_TARGET = 1e-3
 GAMMA_REFS_DEG = (70.0, 80.0, 90.0, 100.0, 110.0, 120.0)
 SIGMA_REF_DEG = 70.0
@@ -106,8 +106,8 @@ def run(steps: int, *, segment: int = 120, jit: bool = True) -> dict[str, Any]:
     ipopt_s["cold_start_ms"] = t_ipopt[0] * 1e3
     speedup = ipopt_s["median_ms"] / vpc_s["median_ms"]
     targets = {
-        "vpc_p99_le_1ms": vpc_s["p99_ms"] <= P99_TARGET_MS,
-        "speedup_ge_5x": speedup >= SPEEDUP_TARGET,
+        "vpc_p99_le_0.3ms": vpc_s["p99_ms"] <= P99_TARGET_MS,
+        "speedup_ge_10x": speedup >= SPEEDUP_TARGET,
         "cost_rel_diff_le_1e-3": compared > 0 and rel_max <= COST_REL_TARGET,
         "no_fallback": fallbacks == 0,
     }
@@ -181,8 +181,8 @@ def _report(res: dict[str, Any]) -> str:
         f"{res['cost_rel_diff_max']:.2e} (max abs {res['cost_abs_diff_max']:.2e})",
         f"VPC fallbacks: {res['vpc_fallbacks']}",
         "",
-        f"target VPC p99 <= {P99_TARGET_MS:g} ms:       {mark(t['vpc_p99_le_1ms'])} ({v['p99_ms']:.3f} ms)",
-        f"target speedup >= {SPEEDUP_TARGET:g}x:         {mark(t['speedup_ge_5x'])} ({res['speedup_median']:.1f}x)",
+        f"target VPC p99 <= {P99_TARGET_MS:g} ms:       {mark(t['vpc_p99_le_0.3ms'])} ({v['p99_ms']:.3f} ms)",
+        f"target speedup >= {SPEEDUP_TARGET:g}x:         {mark(t['speedup_ge_10x'])} ({res['speedup_median']:.1f}x)",
         f"target cost rel. diff <= {COST_REL_TARGET:g}: "
         f"{mark(t['cost_rel_diff_le_1e-3'])} ({res['cost_rel_diff_max']:.2e})",
         f"target no VPC fallback:        {mark(t['no_fallback'])}",
