@@ -28,6 +28,7 @@ import yaml
 from std_msgs.msg import String
 
 from spiral_avoid.bags.reader import read_bag
+from spiral_avoid.bags.records import encounter_from_record
 from spiral_avoid.bags.replay import main as replay_main
 from spiral_avoid.campaign.encounter_run import EncounterRunner
 from spiral_avoid.core.params import load_params
@@ -168,6 +169,9 @@ def test_two_namespaced_graphs_in_one_domain_fly_their_own_encounters(tmp_path: 
         (first,) = bag.on("/sim/encounter")[:1]
         msg = bag.decode(first)
         assert isinstance(msg, String) and json.loads(msg.data)["seed"] == seed
+        assert f"{ns}/sim/encounter_record" in recorded and "/sim/encounter_record" not in recorded, recorded
+        (typed,) = bag.on("/sim/encounter_record")  # its typed twin, read as the root namespace's too
+        assert encounter_from_record(typed.data).seed == seed
         # Replay (offline) reads the namespaced bag with no --map: its inputs, the recorded outputs, and this
         # vehicle's statuses on the shared /diagnostics (the sim's encounter start, the supervisor's k_s).
         # (The setpoint verdict's tolerance for graph bags is not this test's business.)

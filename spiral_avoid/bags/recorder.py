@@ -234,7 +234,8 @@ def make_recorder_node(writer: BagWriter, *, topics: Sequence[str] | None, exclu
                 self._log().warning(f"{self.encounter_topic}: not an encounter record; recorded as received only")
                 return
             offered = self.writer.topics[self.encounter_topic].offered_qos
-            write_encounter_record(self.writer, enc, now, offered_qos=offered)
+            # Next to the JSON topic it twins (namespaced with it, so a namespaced bag holds one namespace).
+            write_encounter_record(self.writer, enc, now, offered_qos=offered, topic=f"{self.encounter_topic}_record")
 
     return RecorderNode()
 

@@ -71,10 +71,11 @@ def encounter_from_record(data: bytes) -> Encounter:
 
 
 def write_encounter_record(writer: BagWriter, enc: Encounter, log_time_ns: int, *,
-                           offered_qos: Sequence[QosDict] | None = None) -> None:
-    """Add ``/sim/encounter_record`` to ``writer`` (once) and write ``enc`` on it at ``log_time_ns``."""
-    writer.add_topic(ENCOUNTER_RECORD_TOPIC, ENCOUNTER_RECORD_TYPE, offered_qos=offered_qos)
-    writer.write(ENCOUNTER_RECORD_TOPIC, encounter_record_cdr(enc), log_time_ns)
+                           offered_qos: Sequence[QosDict] | None = None, topic: str = ENCOUNTER_RECORD_TOPIC) -> None:
+    """Add ``topic`` (``/sim/encounter_record``; under a namespace the recorder passes the namespaced name,
+    ``/uav1/sim/encounter_record``) to ``writer`` (once) and write ``enc`` on it at ``log_time_ns``."""
+    writer.add_topic(topic, ENCOUNTER_RECORD_TYPE, offered_qos=offered_qos)
+    writer.write(topic, encounter_record_cdr(enc), log_time_ns)
 
 
 def encounter_from_json_cdr(data: bytes) -> Encounter | None:
