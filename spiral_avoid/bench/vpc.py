@@ -6,8 +6,10 @@ Runs a closed loop on the VPC's own model (:func:`~spiral_avoid.core.vpc_model.v
 ``x0 = [0, 0, 0, pi/2, 0]`` (features s0 = [90 deg, 0]) with sigma* = 70 deg and gamma* cycling
 through 70, 80, ..., 120 deg (a new reference every ``--segment`` steps, so the run mixes transients
 and steady tracking). At every step both controllers solve at the same state, each warm-started from
-its own previous solution; only the project's VPC drives the loop. Wall time is measured around the
-Python ``step()`` call of each; the statistics are over the warm-started steps 1..N-1 (step 0, the
+its own previous solution; only the project's VPC drives the loop. The VPC flies the whole loop first,
+alone (as on the flight computer), then IPOPT solves at the recorded states in order: interleaved, each
+11 ms IPOPT solve evicted the VPC's caches and raised its p99 by about 0.1 ms. Wall time is measured
+around the Python ``step()`` call of each; the statistics are over the warm-started steps 1..N-1 (step 0, the
 cold start, is reported separately). Targets (issue 10): VPC p99 <= 0.3 ms, VPC median >= 10x faster than
 IPOPT's, and J_s* within 1e-3 relative of IPOPT's wherever both converged. Exit status 0 when all targets pass,
 1 otherwise.
@@ -78,14 +80,25 @@ def run(steps: int, *, segment: int = 120, jit: bool = True) -> dict[str, Any]:
     rel_max = 0.0
     abs_max = 0.0
     gc.collect()
+    # The VPC flies the whole loop first, alone, as on the flight computer: an 11 ms IPOPT solve between
+    # two of its steps would evict its caches and time that, not the VPC. IPOPT then solves at the very
+    # states and references the loop visited, in order, each step warm-started from its own previous
+    # solution: the same problems as when the two alternated (only the VPC ever drove the loop).
+    visited: list[tuple[np.ndarray, tuple[float, float]]] = []
+    results = []
     for k in range(steps):
         gamma_ref = math.radians(GAMMA_REFS_DEG[(k // segment) % len(GAMMA_REFS_DEG)])
         s_ref = (math.radians(SIGMA_REF_DEG), gamma_ref)
+        visited.append((x.copy(), s_ref))
         ts = time.perf_counter()
         r = vpc.step(x, s_ref)
         t_vpc.append(time.perf_counter() - ts)
+        results.append(r)
+        x = np.asarray(vpc_step(x, r.u, cfg), dtype=float)
+    gc.collect()
+    for (xk, s_ref), r in zip(visited, results, strict=True):
         ts = time.perf_counter()
-        ri = ref.step(x, s_ref)
+        ri = ref.step(xk, s_ref)
         t_ipopt.append(time.perf_counter() - ts)
         it_vpc.append(r.stats.iterations)
         it_ipopt.append(ri.stats.iterations)
@@ -97,7 +110,6 @@ def run(steps: int, *, segment: int = 120, jit: bool = True) -> dict[str, Any]:
             diff = abs(r.cost - ri.cost)
             abs_max = max(abs_max, diff)
             rel_max = max(rel_max, diff / max(abs(ri.cost), 1e-300))
-        x = np.asarray(vpc_step(x, r.u, cfg), dtype=float)
     # Step 0 is the cold start (no previous plan): the timing targets are about warm-started steps.
     warm = slice(1, None) if steps > 1 else slice(None)
     vpc_s = _summary(t_vpc[warm], it_vpc[warm], ok_vpc)
