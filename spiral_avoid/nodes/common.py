@@ -478,10 +478,11 @@ def run_node(factory: Callable[[], Node], *, multithreaded: bool = False, argv: 
         except (KeyboardInterrupt, ExternalShutdownException):
             raise
         except Exception:
-            # A SIGINT/SIGTERM that lands while rclpy converts a message it takes raises KeyboardInterrupt
-            # inside the conversion, which pybind11 turns into a RuntimeError ("Unable to convert call
-            # argument ..."); rclpy shuts the context down from its own signal thread a moment later.
-            # That is the requested stop, not a crash; any other exception still is one.
+            # rclpy shuts the context down from its own signal thread: an exception that spin raises
+            # because the context went away under it (or a second signal's KeyboardInterrupt that lands
+            # in a message conversion, which pybind11 turns into a RuntimeError "Unable to convert call
+            # argument ...") is followed by that shutdown within a moment. That is the requested stop,
+            # not a crash; any other exception still is one.
             if not shutdown_follows(SHUTDOWN_AFTER_SIGNAL_S):
                 raise
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -174,8 +174,8 @@ def spin(executor: Executor, nodes: Sequence[Node]) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
     except Exception as exc:
-        # As in run_node: a signal landing in rclpy's message conversion surfaces as a RuntimeError
-        # shortly before the context shuts down; that is the requested stop.
+        # As in run_node: an exception that the context's shutdown follows within a moment is the
+        # requested stop.
         if shutdown_follows(SHUTDOWN_AFTER_SIGNAL_S, nodes[0].context if nodes else None):
             return 0
         who = raising_node(exc.__traceback__, nodes)
