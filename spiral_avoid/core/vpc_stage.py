@@ -105,10 +105,6 @@ class VPCStage:
             self.reference = ref
         return changed
 
-    def reset(self) -> None:
-        """Forget the warm start (a re-decision in guarded mode)."""
-        self.vpc.reset()
-
     def sample(self, t: float) -> VPCInput | VPCSkip:
         """The inputs of instant ``t`` (s) from the histories, or why there are none."""
         ref = self.reference
