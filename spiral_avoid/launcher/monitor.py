@@ -63,6 +63,7 @@ class Monitor:
         self.own_down: list[tuple[float, float]] = []
         """(stamp s, NED down m) of every ``/sim/own/pose``: the altitude after a node failure."""
         self._diag_pub: Any = None
+        self._events_dropped = False
         self._next_report = 0.0
         self._flight_subs: list[Any] = []
         """Subscriptions the flight plot needs: the monitor reports (and the sim starts) once all are matched."""
@@ -174,7 +175,16 @@ class Monitor:
 
     # queries
     def spin(self, timeout_s: float) -> None:
-        """Wait up to ``timeout_s`` for a message, then handle whatever else is queued (bounded)."""
+        """Wait up to ``timeout_s`` for a message, then handle whatever else is queued (bounded).
+
+        The first call drops the QoS event handlers of what the monitor (or a subclass) subscribed in
+        its constructor: it shares the graph's cores (:mod:`spiral_avoid.nodes.qos_events`).
+        """
+        if not self._events_dropped:
+            from spiral_avoid.nodes.qos_events import drop_qos_event_handlers
+
+            self._events_dropped = True
+            drop_qos_event_handlers(self.node)
         self.executor.spin_once(timeout_sec=timeout_s)
         for _ in range(500):
             n = self.callbacks

@@ -53,6 +53,7 @@ from spiral_avoid.core.errors import ParameterError, SpiralAvoidError
 from spiral_avoid.core.local_params import LOCAL_SCHEMA, RUNTIME
 from spiral_avoid.core.params import COMMON, SCHEMA, ParamSpec, cross_check, load_params, removed_hint, validate_value
 from spiral_avoid.nodes import realtime
+from spiral_avoid.nodes.qos_events import drop_qos_event_handlers
 from spiral_avoid.nodes.realtime import RealtimeResult
 
 _TYPES = {
@@ -187,12 +188,14 @@ def override_error(key: str, exc: Exception) -> str:
 
 
 def schedule_node(node: Node) -> RealtimeResult:
-    """Declare the run-time parameters every node has and apply them to the process.
+    """Declare the run-time parameters every node has and apply them to the process; first drop the
+    node's QoS event handlers (:func:`~.qos_events.drop_qos_event_handlers`: most of an executor wait).
 
     ``realtime_priority`` (see :mod:`.realtime`): a refusal is logged as a warning and reported on
     ``/diagnostics`` (``scheduling``). ``timing_trace_dir``: the node's loop timing (if it times one)
     also writes its trace there. A value out of range raises :class:`NodeConfigError`.
     """
+    drop_qos_event_handlers(node)  # off every executor wait; incompatible publishers: NodeHealth reports them
     priority = int(declare_checked(node, realtime.PARAM, 0, RUNTIME[realtime.PARAM]))
     trace_dir = str(declare_checked(node, TIMING_TRACE_PARAM, "", RUNTIME[TIMING_TRACE_PARAM]))
     health = getattr(node, "health", None)

@@ -19,6 +19,7 @@ from spiral_avoid.core.history import StampedHistory
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.loop_timing import LoopTiming
 from spiral_avoid.nodes.naming import node_status_name
+from spiral_avoid.nodes.qos_events import IncompatiblePublishers, Input
 from spiral_avoid.nodes.stamps import now_s
 
 _T = TypeVar("_T")
@@ -75,6 +76,7 @@ class NodeHealth:
         self._lock = threading.RLock()  # callbacks of several groups may update it concurrently
         self.loop: LoopTiming | None = None
         """The node's control-rate loop timing, reported as ``loop_*`` values (see :meth:`time_loop`)."""
+        self._unheard = IncompatiblePublishers(node, (), lambda text: self._log("qos", text, warn=True))
         self._pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS.name, topics.qos_for(topics.DIAGNOSTICS))
         self._timer = node.create_timer(
             period_s, self.publish, callback_group=callback_group, clock=Clock(clock_type=ClockType.STEADY_TIME)
@@ -84,6 +86,11 @@ class NodeHealth:
         """Start reporting the jitter of the node's control-rate loop; the node calls ``.tick`` on the result."""
         self.loop = LoopTiming(period_s)
         return self.loop
+
+    def watch_publishers(self, name: str, subscription: Any, type_name: str) -> None:
+        """Report publishers that cannot reach input ``name`` (``subscription``, of ``pkg/msg/Type``
+        ``type_name``): incompatible QoS or type, checked at every report (:mod:`.qos_events`)."""
+        self._unheard.inputs = (*self._unheard.inputs, Input(name, subscription, type_name))
 
     def count(self, key: str, n: int = 1) -> int:
         """Add ``n`` to counter ``key``; returns the new value."""
@@ -190,10 +197,16 @@ class NodeHealth:
         try:
             # The loop summary outside the lock: the loop's own thread (the sim's) takes it to count.
             loop = {} if self.loop is None else self.loop.summary()
+            unheard = {name: n for name, n in self._unheard.check().items() if n}
             with self._lock:
                 st = self.status()
                 self._reported = dict(self.counters)
             st.values.extend(KeyValue(key=k, value=v) for k, v in loop.items())
+            if unheard:
+                st.values.extend(KeyValue(key=f"incompatible_publishers_{k}", value=str(n)) for k, n in unheard.items())
+                st.level = DiagnosticStatus.WARN
+                text = ", ".join(f"{n} publisher(s) of {k} not heard (QoS or type)" for k, n in unheard.items())
+                st.message = text if st.message == "ok" else f"{st.message}; {text}"
             arr = DiagnosticArray()
             arr.header.stamp = self.node.get_clock().now().to_msg()
             arr.status = [st]

@@ -153,4 +153,5 @@ def gated_subscription(
 
     sub = node.create_subscription(msg_type, topic.name, gated, topics.subscription_qos(topic), callback_group=group)
     gate.group, gate.subscription = group, sub
+    health.watch_publishers(name, sub, topic.type_name)
     return sub
