@@ -28,6 +28,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from test_launch_graph import KIND, SEED, Launch, check_graph_flight, env, in_process_reference, launcher
 
+from spiral_avoid.launcher.config import COMPOSE_PRESETS
 from spiral_avoid.nodes import container
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -177,19 +178,32 @@ def test_raising_node_finds_the_node_whose_method_raised() -> None:
 # --- the composed graph (tier 3) -------------------------------------------------------------------
 
 
-def test_the_avoidance_nodes_composed_fly_the_encounter_like_the_in_process_loop(tmp_path: Path) -> None:
-    """``--compose avoidance``: the graph's outcome agrees with the in-process loop as the separate-process
-    graph must (test_launch_graph's check: branch, k_d, minimum range and k_s within its tolerances)."""
+IN_PROCESS = {
+    "avoidance": ["/avoidance/features", "/avoidance/reference", "/vpc/output"],
+    "all": ["/avoidance/decision", "/avoidance/features", "/avoidance/reference", "/camera/angular_size",
+            "/camera/bearing", "/setpoint/active", "/supervisor/mode", "/vehicle/attitude", "/vehicle/velocity",
+            "/vpc/output"],
+}
+"""What each grouping delivers in-process (spiral_avoid.nodes.intra_process): a topic whose publisher is a member."""
+
+
+@pytest.mark.parametrize("spec", list(IN_PROCESS))
+def test_composed_nodes_fly_the_encounter_like_the_in_process_loop(tmp_path: Path, spec: str) -> None:
+    """``--compose avoidance`` and ``all``: the graph's outcome agrees with the in-process loop as the
+    separate-process graph must (test_launch_graph's check: branch, k_d, minimum range and k_s within its
+    tolerances), with the topics between members delivered in-process."""
     enc, ref = in_process_reference()
     proc = subprocess.run(
-        launcher("--compose", "avoidance", "--encounter", KIND, "--seed", str(SEED), "--rate", "1", "--json",
+        launcher("--compose", spec, "--encounter", KIND, "--seed", str(SEED), "--rate", "1", "--json",
                  "--quiet", "--log-dir", str(tmp_path)),
         capture_output=True, text=True, timeout=85, env=env(), cwd=ROOT,
     )
     check_graph_flight(proc, enc, ref, False)
-    label = "+".join(AVOIDANCE)
+    label = "+".join(COMPOSE_PRESETS[spec][0])
     assert re.search(rf"{re.escape(label)} \(pid \d+\)", proc.stderr), proc.stderr[-2000:]
-    assert (tmp_path / f"{label}.log").exists() and not (tmp_path / "vpc_controller.log").exists()
+    log = (tmp_path / f"{label}.log").read_text()
+    assert not (tmp_path / "vpc_controller.log").exists()
+    assert f"in-process delivery (DDS still carries them out): {', '.join(IN_PROCESS[spec])}" in log, log[-3000:]
 
 
 def test_a_killed_container_is_reported_dead_for_each_of_its_nodes(tmp_path: Path) -> None:

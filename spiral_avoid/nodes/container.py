@@ -4,9 +4,13 @@
 single|multi] --ros-args ...``
 
 What an rclcpp component container is to C++ nodes: the named nodes are built in this one process
-and spun by one executor, and they still talk over rclpy topics (intra-process through the same
-DDS participant), so the topic contract, bags and tools see exactly what separate processes
-publish. Each node behaves as under :func:`~spiral_avoid.nodes.common.run_node`:
+and spun by one executor, and they still talk over rclpy topics, so the topic contract, bags and
+tools see exactly what separate processes publish. With the single-threaded executor, as rclcpp's
+intra-process communication does, a topic published by a member reaches the other members as the
+message object itself, on DDS for everyone else (:mod:`.intra_process`: the VPC tick, the
+supervisor's step and the bridge's send then run in one callback), and the members share one
+``/clock`` subscription. The executor serves the control path first (:data:`CONTROL_PATH`). Each
+node behaves as under :func:`~spiral_avoid.nodes.common.run_node`:
 
 * the ROS arguments are the same for every node, and rcl applies them per node name: a
   ``--params-file`` section ``vpc_controller:`` (or ``/uav1/vpc_controller:``) reaches that node only,
@@ -29,7 +33,8 @@ Executors: ``single`` (default: rclpy's ``SingleThreadedExecutor``) or ``multi``
 (``MultiThreadedExecutor``, 2 threads). rclpy's ``rclpy.experimental.EventsExecutor`` was tried and is
 not offered: with the pinned rclpy (Jazzy wheels) and these four avoidance nodes it served the first
 timer tick, then spun at ~80 % of a core serving nothing and ignored SIGTERM and SIGINT (SIGKILL
-needed). ``python -m spiral_avoid.bench.graph --compare-compose`` measures the rest.
+needed); its timers manager does not support a simulated clock (ros2/rclcpp#2457), and every timer
+of the graph runs on sim time. ``python -m spiral_avoid.bench.graph --compare-compose`` measures the rest.
 """
 
 from __future__ import annotations
@@ -54,7 +59,7 @@ from rclpy.executors import (
 from rclpy.node import Node
 from rclpy.utilities import try_shutdown
 
-from spiral_avoid.nodes import realtime
+from spiral_avoid.nodes import intra_process, realtime
 from spiral_avoid.nodes.common import (
     ROS_ARGS,
     SHUTDOWN_AFTER_SIGNAL_S,
@@ -67,6 +72,7 @@ from spiral_avoid.nodes.common import (
     schedule_node,
     shutdown_follows,
 )
+from spiral_avoid.nodes.intra_process import IntraProcess
 
 CONTAINER_NAME = "spiral_avoid_container"
 """What the container's own messages are signed with (it is no node)."""
@@ -167,6 +173,28 @@ def build_node(name: str, built: list[Node]) -> None:
     schedule_node(node)
 
 
+CONTROL_PATH = ("vpc_controller", "resolution_supervisor", "mavlink_bridge")
+"""The 40 Hz chain from the VPC tick to the autopilot: served first when several entities are ready."""
+
+
+def control_first(nodes: Sequence[Node]) -> list[Node]:
+    """``nodes`` with those of :data:`CONTROL_PATH` first (in its order), the rest as given."""
+    rank = {name: i for i, name in enumerate(CONTROL_PATH)}
+    return sorted(nodes, key=lambda n: rank.get(n.get_name(), len(rank)))
+
+
+def wire_in_process(nodes: Sequence[Node]) -> IntraProcess | None:
+    """One ``/clock`` subscription for all (:func:`.intra_process.share_clock`); deliver the topics the
+    nodes exchange in-process (:mod:`.intra_process`) and log which."""
+    intra_process.share_clock(nodes)
+    bus = intra_process.connect(nodes)
+    if bus is not None and nodes:
+        nodes[0].get_logger().info(
+            f"{CONTAINER_NAME}: in-process delivery (DDS still carries them out): {', '.join(sorted(bus.topics))}"
+        )
+    return bus
+
+
 def spin(executor: Executor, nodes: Sequence[Node]) -> int:
     """Spin until shutdown; 0 on a requested stop, :data:`CALLBACK_FAILED_EXIT` when a callback raised."""
     try:
@@ -225,8 +253,11 @@ def run_container(argv: Sequence[str] | None = None) -> int:
             raise
         gc.collect()
         gc.freeze()  # see run_node: the collector then walks only what the callbacks allocate
+        order = control_first(nodes)
+        if kind == "single":
+            wire_in_process(order)
         executor = make_executor(kind)
-        for node in nodes:
+        for node in order:  # rclpy's executors serve ready entities node by node, in this order
             executor.add_node(node)
         return spin(executor, nodes)
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -197,7 +197,7 @@ class NodeHealth:
         try:
             # The loop summary outside the lock: the loop's own thread (the sim's) takes it to count.
             loop = {} if self.loop is None else self.loop.summary()
-            unheard = {name: n for name, n in self._unheard.check().items() if n}
+            unheard = {name: n for name, n in self._unheard.check(time.monotonic()).items() if n}
             with self._lock:
                 st = self.status()
                 self._reported = dict(self.counters)

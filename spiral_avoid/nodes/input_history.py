@@ -25,6 +25,8 @@ from typing import Any
 
 from rclpy.exceptions import InvalidHandle
 
+from spiral_avoid.nodes.intra_process import drain_for
+
 TAKE_LIMIT = 64
 """At most this many queued messages per subscription per call of :func:`take_pending`."""
 
@@ -32,9 +34,12 @@ TAKE_LIMIT = 64
 def take_pending(subscriptions: Iterable[Any], limit: int = TAKE_LIMIT) -> int:
     """Run the callback of every message already queued on ``subscriptions`` (rclpy ``Subscription``
     objects whose callbacks take the message only), oldest first per subscription, at most ``limit``
-    each; returns how many ran. A destroyed subscription is skipped."""
+    each; returns how many ran. A destroyed subscription is skipped; one a container moved in-process
+    (:mod:`.intra_process`) has what other threads published delivered now."""
     n = 0
     for sub in subscriptions:
+        if drain_for(sub):  # moved in-process in a container: what another thread published is queued there
+            continue
         for _ in range(limit):
             try:
                 with sub.handle:

@@ -19,15 +19,20 @@ subscriber side of an incompatible pair (this project's nodes, ``ros2 topic echo
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import cast
 
 from rclpy.event_handler import EventHandler
+from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import QoSCompatibility, QoSProfile, qos_check_compatible
 from rclpy.subscription import Subscription
+
+CHECK_PERIOD_S = 1.0
+"""Graph look-ups at most this often (wall s), whatever the diagnostics rate (the launcher's is 10 Hz)."""
 
 
 def drop_qos_event_handlers(node: Node) -> int:
@@ -65,12 +70,23 @@ class IncompatiblePublishers:
         self.inputs = tuple(inputs)
         self.warn = warn
         self._warned: set[tuple[str, bytes]] = set()
+        self._counts: dict[str, int] = {}
+        self._next_check = -math.inf
 
-    def check(self) -> dict[str, int]:
-        """Look now: ``{input name: incompatible publishers}``; warns once per newly seen one."""
+    def check(self, wall_s: float | None = None) -> dict[str, int]:
+        """``{input name: incompatible publishers}``, looked up at most every :data:`CHECK_PERIOD_S` of
+        wall time ``wall_s`` (``time.monotonic()``; None = look now); warns once per newly seen one."""
+        if wall_s is not None:
+            if wall_s < self._next_check:
+                return self._counts
+            self._next_check = wall_s + CHECK_PERIOD_S
         counts: dict[str, int] = {}
         for inp in self.inputs:
-            topic = inp.subscription.topic_name
+            try:
+                topic = inp.subscription.topic_name
+            except InvalidHandle:  # destroyed (a container delivers it in-process now): nothing to match
+                self.inputs = tuple(i for i in self.inputs if i is not inp)
+                continue
             sub_qos = inp.subscription.qos_profile
             n = 0
             for info in self.node.get_publishers_info_by_topic(topic):
@@ -84,6 +100,7 @@ class IncompatiblePublishers:
                     self.warn(f"publisher {info.node_namespace.rstrip('/')}/{info.node_name} on '{topic}' "
                               f"is not heard: {why}")
             counts[inp.name] = n
+        self._counts = counts
         return counts
 
 

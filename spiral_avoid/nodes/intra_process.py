@@ -1,0 +1,192 @@
+"""In-process delivery between the nodes of one container, as rclcpp's intra-process communication.
+
+In a container (:mod:`.container`) the nodes share one DDS participant, yet each message between
+two of them still went through the middleware: serialised, taken again, converted back to Python,
+and one executor wait per subscriber. On the 40 Hz control path (VPC tick -> ``/vpc/output`` ->
+supervisor -> ``/setpoint/active`` -> bridge -> SET_ATTITUDE_TARGET) that was two DDS hops and
+several waits: 2.3 ms median from the VPC tick to the wire (``python -m spiral_avoid.bench.graph
+--compare-compose all``).
+
+:func:`connect` wires the nodes of a container after they are built, for every topic of the graph's
+contract (:mod:`.topics`) whose one publisher node is in the container (``/clock``, ``/diagnostics``
+and rclpy's own topics stay on DDS):
+
+* the subscriptions of the container's nodes to that topic are destroyed on DDS; their callbacks
+  (the gated ones, so the frame check and the rate limit of :mod:`.input_gate` still apply) are
+  called with the published message object itself;
+* the publisher still publishes on DDS, so bags, ``ros2 topic``, Foxglove and nodes in other
+  processes see exactly what they saw (a stream topic no one outside listens to is not serialised
+  at all; a latched one always is, for late joiners);
+* a publisher outside the container on such a topic is not heard inside it: within a composed
+  group, a topic that one of its own nodes produces is that node's alone (a rogue publisher of
+  ``/setpoint/active`` cannot reach the bridge). The start-up log lists the topics.
+
+Delivery runs to completion on the executor's thread, in publishing order: a message published by a
+callback reaches its subscribers' callbacks before that publish returns (so the supervisor's step
+and the bridge's send happen inside the VPC tick), and what those callbacks publish in turn is
+delivered after them, never by recursion. A message published on another thread (the simulator's
+loop, the bridge's MAVLink receiver) is queued and delivered by the executor, woken by a guard
+condition, or earlier by a tick that takes its pending inputs
+(:func:`~.input_history.take_pending`). A delivered callback that raises stops the container as
+any raising callback does (its node is named), not the publisher's callback.
+
+Only with the container's single-threaded executor: a multi-threaded one would run the delivered
+callbacks outside their callback groups.
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from rclpy.clock import ROSClock
+from rclpy.node import Node
+from rclpy.publisher import Publisher
+from rclpy.subscription import Subscription
+from rclpy.time_source import TimeSource
+
+from spiral_avoid.nodes import topics
+
+ON_DDS_ONLY = frozenset({topics.CLOCK.name, topics.DIAGNOSTICS.name})
+"""Contract topics never delivered in-process: every node's TimeSource takes ``/clock``, and
+``/diagnostics`` has a publisher in every node and in the launcher."""
+
+_BUS_OF: weakref.WeakKeyDictionary[Subscription, IntraProcess] = weakref.WeakKeyDictionary()
+
+
+@dataclass
+class _Topic:
+    name: str
+    latched: bool
+    callbacks: list[Callable[[Any], None]] = field(default_factory=list)
+
+
+class IntraProcess:
+    """The in-process delivery of one container (see the module doc); built by :func:`connect`."""
+
+    def __init__(self, guard_node: Node) -> None:
+        self._thread = threading.get_ident()
+        self._queue: deque[tuple[_Topic, Any]] = deque()
+        self._draining = False
+        self._failure: BaseException | None = None
+        self.topics: dict[str, _Topic] = {}
+        self._guard = guard_node.create_guard_condition(self._on_guard)
+
+    # --- delivery --------------------------------------------------------------------------------
+
+    def publish(self, topic: _Topic, dds_publish: Callable[[Any], None], publisher: Publisher, msg: Any) -> None:
+        """Publish ``msg`` on DDS (when someone outside listens, or always if latched), then in-process."""
+        if topic.latched or publisher.get_subscription_count() > 0:
+            dds_publish(msg)
+        self._queue.append((topic, msg))
+        if threading.get_ident() == self._thread:
+            self.drain()
+        else:
+            self._guard.trigger()
+
+    def drain(self) -> None:
+        """Deliver what is queued, oldest first, on the executor's thread; nested publishes join the queue."""
+        if self._draining or threading.get_ident() != self._thread:
+            return
+        self._draining = True
+        try:
+            while self._queue and self._failure is None:
+                topic, msg = self._queue.popleft()
+                for callback in topic.callbacks:
+                    try:
+                        callback(msg)
+                    except Exception as exc:  # the container's rule: a raising callback stops it
+                        self._failure = exc
+                        self._guard.trigger()
+                        return
+        finally:
+            self._draining = False
+
+    def _on_guard(self) -> None:
+        failure, self._failure = self._failure, None
+        if failure is not None:
+            raise failure  # spin() raises it: the container names the node from its traceback
+        self.drain()
+
+
+def connect(nodes: Sequence[Node]) -> IntraProcess | None:
+    """Wire in-process delivery between ``nodes`` (built, not spinning yet; see the module doc).
+
+    Returns the wiring, or None when no topic has both its publisher and a subscriber among them.
+    Must be called on the thread that will spin the container's single-threaded executor.
+    """
+    by_name = {n.get_name(): n for n in nodes}
+    contract = {t.name: t for t in topics.ALL_TOPICS if t.name not in ON_DDS_ONLY}
+    pubs: dict[str, tuple[Node, Publisher, topics.Topic]] = {}
+    for node in nodes:
+        for pub in node.publishers:
+            local = _contract_name(node, pub.topic_name)
+            t = contract.get(local)
+            if t is not None and by_name.get(t.publisher) is node:
+                pubs[pub.topic_name] = (node, pub, t)
+    subs = [(node, sub) for node in nodes for sub in node.subscriptions if sub.topic_name in pubs]
+    if not subs:
+        return None
+    bus = IntraProcess(nodes[0])
+    for node, sub in subs:
+        _, pub, t = pubs[sub.topic_name]
+        if sub.msg_type is not pub.msg_type:
+            continue  # not the contract's type: left on DDS (its own checks report it)
+        entry = bus.topics.setdefault(sub.topic_name, _Topic(sub.topic_name, t.latched))
+        entry.callbacks.append(sub.callback)
+        _BUS_OF[sub] = bus
+        node.destroy_subscription(sub)
+    for name, entry in bus.topics.items():
+        _, pub, _t = pubs[name]
+        dds_publish = pub.publish
+
+        def publish(msg: Any, entry: _Topic = entry, dds: Callable[[Any], None] = dds_publish,
+                    p: Publisher = pub) -> None:
+            bus.publish(entry, dds, p, msg)
+
+        pub.publish = publish  # type: ignore[method-assign]
+    return bus
+
+
+def share_clock(nodes: Sequence[Node]) -> int:
+    """One ``/clock`` subscription for every sim-time node of a container, instead of one each.
+
+    Every rclpy node's TimeSource subscribes ``/clock`` itself: six takes and six executor callbacks
+    per control step in a container of six. Here the first node's TimeSource sets the clocks of
+    the others (``TimeSource.attach_clock``, rclpy's API for a clock driven by another node's
+    subscription) and theirs unsubscribe. Returns how many subscriptions were dropped. A node
+    whose ``use_sim_time`` is changed at run time afterwards keeps the clock it had (the container
+    is configured at start).
+    """
+    sources = [(n, getattr(n, "_time_source", None)) for n in nodes]
+    active = [(n, ts) for n, ts in sources if isinstance(ts, TimeSource) and ts.ros_time_is_active]
+    if len(active) < 2:
+        return 0
+    _, shared = active[0]
+    dropped = 0
+    for node, ts in active[1:]:
+        clock = node.get_clock()
+        if isinstance(clock, ROSClock):
+            ts.detach_node()
+            shared.attach_clock(clock)
+            dropped += 1
+    return dropped
+
+
+def drain_for(subscription: Any) -> bool:
+    """Deliver what is queued in-process if ``subscription`` was moved in-process; whether it was."""
+    bus = _BUS_OF.get(subscription)
+    if bus is None:
+        return False
+    bus.drain()
+    return True
+
+
+def _contract_name(node: Node, resolved: str) -> str:
+    """The contract's name (relative, as in :mod:`.topics`) of a resolved topic name of ``node``."""
+    prefix = node.get_namespace().rstrip("/") + "/"
+    return resolved[len(prefix):] if resolved.startswith(prefix) else resolved

@@ -1,0 +1,174 @@
+"""In-process delivery in a container (spiral_avoid.nodes.intra_process), over real DDS.
+
+Plain rclpy nodes named like the graph's, with the contract's topics, in one context (as in the
+container): what moves in-process, what DDS still carries, what an outside publisher reaches,
+the order of nested deliveries, a raising callback, and the shared ``/clock``.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+import rclpy
+from node_harness import Harness
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from spiral_avoid.nodes import intra_process, topics
+from spiral_avoid.nodes.input_history import take_pending
+from spiral_avoid.nodes.stamps import time_msg
+
+
+def _msg(t: float, frame: str = "") -> JointState:
+    m = JointState()
+    m.header.stamp = time_msg(t)
+    m.header.frame_id = frame
+    m.name, m.position = ["x"], [t]
+    return m
+
+
+def _stamp(m: JointState) -> float:
+    return float(m.header.stamp.sec) + 1e-9 * float(m.header.stamp.nanosec)
+
+
+class _Graph:
+    """feature_ingest -> /avoidance/features -> vpc_controller, avoidance_decision; vpc_controller ->
+    /vpc/output -> resolution_supervisor -> /setpoint/active -> mavlink_bridge (callbacks recorded)."""
+
+    def __init__(self, h: Harness) -> None:
+        self.events: list[tuple[str, float]] = []
+        self.depth = 0
+        self.max_depth = 0
+        self.raise_in: str | None = None
+        self.fi = h.add(Node("feature_ingest", context=h.context))
+        self.vpc = h.add(Node("vpc_controller", context=h.context))
+        self.ad = h.add(Node("avoidance_decision", context=h.context))
+        self.sup = h.add(Node("resolution_supervisor", context=h.context))
+        self.bridge = h.add(Node("mavlink_bridge", context=h.context))
+        self.features_pub = self.fi.create_publisher(JointState, topics.FEATURES.name, 10)
+        self.vpc_pub = self.vpc.create_publisher(JointState, topics.VPC_OUTPUT.name, 10)
+        self.setpoint_pub = self.sup.create_publisher(JointState, topics.SETPOINT.name, 10)
+        self.vpc_features = self.vpc.create_subscription(
+            JointState, topics.FEATURES.name, self._record("vpc_features"), 10)
+        self.ad.create_subscription(JointState, topics.FEATURES.name, self._record("ad_features"), 10)
+        self.sup.create_subscription(JointState, topics.VPC_OUTPUT.name, self._on_vpc_output, 10)
+        self.bridge.create_subscription(JointState, topics.SETPOINT.name, self._record("bridge_setpoint"), 10)
+        self.nodes = [self.fi, self.vpc, self.ad, self.sup, self.bridge]
+
+    def _record(self, what: str) -> Callable[[JointState], None]:
+        def cb(m: JointState) -> None:
+            if self.raise_in == what:
+                raise RuntimeError(f"{what} failed")
+            self.events.append((what, _stamp(m)))
+        return cb
+
+    def _on_vpc_output(self, m: JointState) -> None:
+        self.depth += 1
+        self.max_depth = max(self.max_depth, self.depth)
+        self.events.append(("sup_vpc_output", _stamp(m)))
+        self.setpoint_pub.publish(_msg(_stamp(m), "vpc"))  # nested: delivered after this callback returns
+        self.events.append(("sup_published", _stamp(m)))
+        self.depth -= 1
+
+
+@pytest.fixture
+def graph() -> Iterator[tuple[Harness, _Graph, intra_process.IntraProcess]]:
+    with Harness() as h:
+        g = _Graph(h)
+        bus = intra_process.connect(g.nodes)
+        assert bus is not None
+        yield h, g, bus
+
+
+def test_topics_a_member_publishes_move_in_process_and_their_dds_subscriptions_go(graph: Any) -> None:
+    _h, g, bus = graph
+    assert sorted(bus.topics) == ["/avoidance/features", "/setpoint/active", "/vpc/output"]
+    remaining = {s.topic_name for n in g.nodes for s in n.subscriptions}
+    assert not remaining & set(bus.topics), remaining
+
+
+def test_a_publish_on_the_executor_thread_is_delivered_before_it_returns_nested_ones_after(graph: Any) -> None:
+    _h, g, _bus = graph
+    g.vpc_pub.publish(_msg(1.0))
+    # Without any spinning: the supervisor's callback ran, and the setpoint it published reached the
+    # bridge after that callback had returned (run to completion, no recursion).
+    assert g.events == [("sup_vpc_output", 1.0), ("sup_published", 1.0), ("bridge_setpoint", 1.0)]
+    assert g.max_depth == 1
+    g.features_pub.publish(_msg(2.0))
+    assert g.events[-2:] == [("vpc_features", 2.0), ("ad_features", 2.0)]
+
+
+def test_a_publish_on_another_thread_waits_for_the_executor_or_a_tick_taking_its_inputs(graph: Any) -> None:
+    h, g, _bus = graph
+    t = threading.Thread(target=lambda: g.features_pub.publish(_msg(3.0)))
+    t.start()
+    t.join()
+    assert g.events == []  # never on the publishing thread
+    assert take_pending([g.vpc_features]) == 0  # moved in-process: what is queued is delivered now
+    assert g.events == [("vpc_features", 3.0), ("ad_features", 3.0)]
+    t = threading.Thread(target=lambda: g.features_pub.publish(_msg(4.0)))
+    t.start()
+    t.join()
+    assert h.spin_until(lambda: ("vpc_features", 4.0) in g.events)  # the guard condition woke the executor
+
+
+def test_dds_still_carries_the_messages_out_and_an_outside_publisher_is_not_heard_inside(graph: Any) -> None:
+    h, g, _bus = graph
+    other = rclpy.Context()
+    rclpy.init(context=other, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        outside = Node("outside_tool", context=other)
+        seen: list[float] = []
+        outside.create_subscription(JointState, topics.SETPOINT.name, lambda m: seen.append(_stamp(m)), 10)
+        rogue = outside.create_publisher(JointState, topics.SETPOINT.name, 10)
+        ex = rclpy.executors.SingleThreadedExecutor(context=other)
+        ex.add_node(outside)
+        assert h.spin_until(lambda: g.setpoint_pub.get_subscription_count() > 0, 5.0)
+        g.vpc_pub.publish(_msg(5.0))
+        for _ in range(200):  # at most 4 s
+            ex.spin_once(timeout_sec=0.02)
+            if seen:
+                break
+        assert seen == [5.0]  # a tool outside the container still sees the setpoint on DDS
+        rogue.publish(_msg(6.0, "vpc"))
+        h.spin_for(0.3)
+        assert ("bridge_setpoint", 6.0) not in g.events  # only the member's own publisher reaches the bridge
+        ex.shutdown()
+        outside.destroy_node()
+    finally:
+        rclpy.shutdown(context=other)
+
+
+def test_a_raising_delivered_callback_fails_the_executor_not_the_publisher(graph: Any) -> None:
+    h, g, _bus = graph
+    g.raise_in = "bridge_setpoint"
+    g.vpc_pub.publish(_msg(7.0))  # the publisher's callback carries on
+    assert ("sup_published", 7.0) in g.events
+    with pytest.raises(RuntimeError, match="bridge_setpoint failed"):
+        for _ in range(50):
+            h.executor.spin_once(timeout_sec=0.02)
+
+
+def test_one_clock_subscription_sets_every_nodes_sim_clock() -> None:
+    with Harness() as h:
+        sim = [Parameter("use_sim_time", value=True)]
+        nodes = [h.add(Node(n, context=h.context, parameter_overrides=sim)) for n in ("vpc_controller",
+                                                                                      "resolution_supervisor",
+                                                                                      "mavlink_bridge")]
+
+        def clock_subs() -> int:
+            return sum(s.topic_name == topics.CLOCK.name for n in nodes for s in n.subscriptions)
+
+        assert clock_subs() == 3
+        assert intra_process.share_clock(nodes) == 2
+        assert clock_subs() == 1
+        pub = h.probe.create_publisher(Clock, topics.CLOCK.name, topics.qos_for(topics.CLOCK))
+        assert h.spin_until(lambda: pub.get_subscription_count() > 0)
+        pub.publish(Clock(clock=time_msg(42.5)))
+        assert h.spin_until(lambda: all(n.get_clock().now().nanoseconds == 42_500_000_000 for n in nodes))
