@@ -18,7 +18,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import Imu, JointState
 
 from spiral_avoid.nodes import intra_process, topics
 from spiral_avoid.nodes.input_history import take_pending
@@ -33,7 +33,7 @@ def _msg(t: float, frame: str = "") -> JointState:
     return m
 
 
-def _stamp(m: JointState) -> float:
+def _stamp(m: Any) -> float:
     return float(m.header.stamp.sec) + 1e-9 * float(m.header.stamp.nanosec)
 
 
@@ -58,7 +58,10 @@ class _Graph:
             JointState, topics.FEATURES.name, self._record("vpc_features"), 10)
         self.ad.create_subscription(JointState, topics.FEATURES.name, self._record("ad_features"), 10)
         self.sup.create_subscription(JointState, topics.VPC_OUTPUT.name, self._on_vpc_output, 10)
-        self.bridge.create_subscription(JointState, topics.SETPOINT.name, self._record("bridge_setpoint"), 10)
+        self.bridge.create_subscription(JointState, topics.SETPOINT.name, self._on_setpoint, 10)
+        self.attitude_pub = self.bridge.create_publisher(Imu, topics.ATTITUDE.name, 10)
+        self.sup.create_subscription(Imu, topics.ATTITUDE.name, self._on_attitude, 10)
+        self.bridge_echoes = False
         self.nodes = [self.fi, self.vpc, self.ad, self.sup, self.bridge]
 
     def _record(self, what: str) -> Callable[[JointState], None]:
@@ -67,6 +70,19 @@ class _Graph:
                 raise RuntimeError(f"{what} failed")
             self.events.append((what, _stamp(m)))
         return cb
+
+    def _on_setpoint(self, m: JointState) -> None:
+        self._record("bridge_setpoint")(m)
+        if self.bridge_echoes:
+            a = Imu()
+            a.header.stamp = m.header.stamp
+            self.attitude_pub.publish(a)
+
+    def _on_attitude(self, m: Imu) -> None:
+        self.depth += 1
+        self.max_depth = max(self.max_depth, self.depth)
+        self.events.append(("sup_attitude", _stamp(m)))
+        self.depth -= 1
 
     def _on_vpc_output(self, m: JointState) -> None:
         self.depth += 1
@@ -88,7 +104,7 @@ def graph() -> Iterator[tuple[Harness, _Graph, intra_process.IntraProcess]]:
 
 def test_topics_a_member_publishes_move_in_process_and_their_dds_subscriptions_go(graph: Any) -> None:
     _h, g, bus = graph
-    assert sorted(bus.topics) == ["/avoidance/features", "/setpoint/active", "/vpc/output"]
+    assert sorted(bus.topics) == ["/avoidance/features", "/setpoint/active", "/vehicle/attitude", "/vpc/output"]
     remaining = {s.topic_name for n in g.nodes for s in n.subscriptions}
     assert not remaining & set(bus.topics), remaining
 
@@ -97,11 +113,20 @@ def test_a_publish_on_the_executor_thread_is_delivered_before_it_returns_nested_
     _h, g, _bus = graph
     g.vpc_pub.publish(_msg(1.0))
     # Without any spinning: the supervisor's callback ran, and the setpoint it published reached the
-    # bridge after that callback had returned (run to completion, no recursion).
-    assert g.events == [("sup_vpc_output", 1.0), ("sup_published", 1.0), ("bridge_setpoint", 1.0)]
-    assert g.max_depth == 1
+    # bridge within it, before the supervisor went on.
+    assert g.events == [("sup_vpc_output", 1.0), ("bridge_setpoint", 1.0), ("sup_published", 1.0)]
     g.features_pub.publish(_msg(2.0))
     assert g.events[-2:] == [("vpc_features", 2.0), ("ad_features", 2.0)]
+
+
+def test_a_message_back_to_a_node_up_the_stack_waits_for_the_executor(graph: Any) -> None:
+    h, g, _bus = graph
+    g.bridge_echoes = True  # its setpoint callback publishes an attitude, which the supervisor takes
+    g.vpc_pub.publish(_msg(1.5))
+    assert ("sup_attitude", 1.5) not in g.events  # the supervisor was still in its callback: no re-entry
+    assert g.max_depth == 1
+    assert h.spin_until(lambda: ("sup_attitude", 1.5) in g.events)
+    assert g.events.index(("sup_attitude", 1.5)) > g.events.index(("sup_published", 1.5))
 
 
 def test_a_publish_on_another_thread_waits_for_the_executor_or_a_tick_taking_its_inputs(graph: Any) -> None:
@@ -166,9 +191,58 @@ def test_one_clock_subscription_sets_every_nodes_sim_clock() -> None:
             return sum(s.topic_name == topics.CLOCK.name for n in nodes for s in n.subscriptions)
 
         assert clock_subs() == 3
-        assert intra_process.share_clock(nodes) == 2
+        assert intra_process.share_clock(nodes) is not None
         assert clock_subs() == 1
         pub = h.probe.create_publisher(Clock, topics.CLOCK.name, topics.qos_for(topics.CLOCK))
         assert h.spin_until(lambda: pub.get_subscription_count() > 0)
         pub.publish(Clock(clock=time_msg(42.5)))
         assert h.spin_until(lambda: all(n.get_clock().now().nanoseconds == 42_500_000_000 for n in nodes))
+
+
+def test_a_member_simulators_clock_sets_the_members_clocks_as_it_publishes() -> None:
+    with Harness() as h:
+        sim = [Parameter("use_sim_time", value=True)]
+        nodes = [h.add(Node(n, context=h.context, parameter_overrides=sim)) for n in ("resolution_supervisor",
+                                                                                      "vpc_controller")]
+        simulator = h.add(Node("quadrotor_sim", context=h.context))
+        clock_pub = simulator.create_publisher(Clock, topics.CLOCK.name, topics.qos_for(topics.CLOCK))
+        outside: list[float] = []
+        h.probe.create_subscription(Clock, topics.CLOCK.name,
+                                    lambda m: outside.append(m.clock.sec + 1e-9 * m.clock.nanosec), 10)
+        source = intra_process.share_clock([*nodes, simulator])
+        assert source is not None and intra_process.drive_clock([*nodes, simulator], source)
+        assert not any(s.topic_name == topics.CLOCK.name for n in nodes for s in n.subscriptions)
+        assert h.spin_until(lambda: clock_pub.get_subscription_count() > 0)
+        t = threading.Thread(target=lambda: clock_pub.publish(Clock(clock=time_msg(7.25))))
+        t.start()
+        t.join()
+        # Set on the publishing thread itself, before any spin; DDS still carries it to the probe.
+        assert all(n.get_clock().now().nanoseconds == 7_250_000_000 for n in nodes)
+        assert h.spin_until(lambda: outside == [7.25])
+
+
+def test_a_callback_that_drains_during_a_drain_takes_the_rest_in_order(graph: Any) -> None:
+    _h, g, bus = graph
+    drained_inside: list[int] = []
+    for t in (1.0, 2.0, 3.0):
+        th = threading.Thread(target=lambda t=t: g.features_pub.publish(_msg(t)))
+        th.start()
+        th.join()
+    # The first delivery drains again (as a tick's take_pending does): nothing overtakes, each once.
+    first = True
+
+    def draining_record(m: JointState) -> None:
+        nonlocal first
+        g.events.append(("vpc_features", _stamp(m)))
+        if first:
+            first = False
+            drained_inside.append(len(g.events))
+            bus.drain()
+
+    topic = bus.topics["/" + topics.FEATURES.name]
+    topic.subscribers[0] = (g.vpc, draining_record)
+    bus.drain()
+    vpc = [t for what, t in g.events if what == "vpc_features"]
+    ad = [t for what, t in g.events if what == "ad_features"]
+    assert vpc == [1.0, 2.0, 3.0] and ad == [1.0, 2.0, 3.0]
+    assert drained_inside == [1]

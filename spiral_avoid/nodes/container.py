@@ -173,7 +173,7 @@ def build_node(name: str, built: list[Node]) -> None:
     schedule_node(node)
 
 
-CONTROL_PATH = ("vpc_controller", "resolution_supervisor", "mavlink_bridge")
+CONTROL_PATH = ("resolution_supervisor", "vpc_controller", "mavlink_bridge")
 """The 40 Hz chain from the VPC tick to the autopilot: served first when several entities are ready."""
 
 
@@ -186,7 +186,9 @@ def control_first(nodes: Sequence[Node]) -> list[Node]:
 def wire_in_process(nodes: Sequence[Node]) -> IntraProcess | None:
     """One ``/clock`` subscription for all (:func:`.intra_process.share_clock`); deliver the topics the
     nodes exchange in-process (:mod:`.intra_process`) and log which."""
-    intra_process.share_clock(nodes)
+    source = intra_process.share_clock(nodes)
+    if source is not None and intra_process.drive_clock(nodes, source):
+        nodes[0].get_logger().info(f"{CONTAINER_NAME}: the simulator's /clock sets its members' clocks directly")
     bus = intra_process.connect(nodes)
     if bus is not None and nodes:
         nodes[0].get_logger().info(

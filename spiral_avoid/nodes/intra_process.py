@@ -21,14 +21,19 @@ and rclpy's own topics stay on DDS):
   group, a topic that one of its own nodes produces is that node's alone (a rogue publisher of
   ``/setpoint/active`` cannot reach the bridge). The start-up log lists the topics.
 
-Delivery runs to completion on the executor's thread, in publishing order: a message published by a
-callback reaches its subscribers' callbacks before that publish returns (so the supervisor's step
-and the bridge's send happen inside the VPC tick), and what those callbacks publish in turn is
-delivered after them, never by recursion. A message published on another thread (the simulator's
-loop, the bridge's MAVLink receiver) is queued and delivered by the executor, woken by a guard
-condition, or earlier by a tick that takes its pending inputs
-(:func:`~.input_history.take_pending`). A delivered callback that raises stops the container as
-any raising callback does (its node is named), not the publisher's callback.
+Delivery runs on the executor's thread, depth first: a message published by a callback reaches its
+subscribers' callbacks before that publish returns, and what they publish in turn within them (so
+the supervisor's step and the bridge's send happen inside the VPC tick, before any of them goes on
+to its other topics), except to a node whose callback is already running up the stack: that message
+waits for the executor, so no callback is ever re-entered. The in-process delivery comes before the
+DDS publish: the control path first, observers after. A message published on another thread (the
+simulator's loop, the bridge's MAVLink receiver) is queued and delivered by the executor, woken by a
+guard condition, or earlier by a tick that takes its pending inputs
+(:func:`~.input_history.take_pending`). A delivered callback that raises stops the container as any
+raising callback does (its node is named), not the publisher's callback.
+
+Sim time: the members share one ``/clock`` subscription (:func:`share_clock`), and when the
+simulator is a member its ``/clock`` publish sets their clocks itself (:func:`drive_clock`).
 
 Only with the container's single-threaded executor: a multi-threaded one would run the delivered
 callbacks outside their callback groups.
@@ -47,7 +52,9 @@ from rclpy.clock import ROSClock
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.subscription import Subscription
+from rclpy.time import Time
 from rclpy.time_source import TimeSource
+from rosgraph_msgs.msg import Clock
 
 from spiral_avoid.nodes import topics
 
@@ -62,7 +69,8 @@ _BUS_OF: weakref.WeakKeyDictionary[Subscription, IntraProcess] = weakref.WeakKey
 class _Topic:
     name: str
     latched: bool
-    callbacks: list[Callable[[Any], None]] = field(default_factory=list)
+    publisher: Node
+    subscribers: list[tuple[Node, Callable[[Any], None]]] = field(default_factory=list)
 
 
 class IntraProcess:
@@ -70,8 +78,13 @@ class IntraProcess:
 
     def __init__(self, guard_node: Node) -> None:
         self._thread = threading.get_ident()
-        self._queue: deque[tuple[_Topic, Any]] = deque()
+        self._queued: deque[tuple[_Topic, Any]] = deque()
+        """Published on another thread: delivered by :meth:`drain` on the executor's."""
+        self._deferred: deque[tuple[Node, Callable[[Any], None], Any]] = deque()
+        """For a node whose callback was running up the stack when its message came (a cycle)."""
+        self._busy: list[Node] = []
         self._draining = False
+        """Nodes with a callback on the executor thread's stack that delivery knows of."""
         self._failure: BaseException | None = None
         self.topics: dict[str, _Topic] = {}
         self._guard = guard_node.create_guard_condition(self._on_guard)
@@ -79,30 +92,55 @@ class IntraProcess:
     # --- delivery --------------------------------------------------------------------------------
 
     def publish(self, topic: _Topic, dds_publish: Callable[[Any], None], publisher: Publisher, msg: Any) -> None:
-        """Publish ``msg`` on DDS (when someone outside listens, or always if latched), then in-process."""
+        """Deliver ``msg`` in-process, then publish it on DDS when someone outside listens (always if latched).
+
+        On the executor's thread the subscribers' callbacks run now, each one's own publishes within it
+        (so the setpoint reaches the bridge before the supervisor goes on to its other topics), except
+        to a node already running up the stack, whose message waits for the executor. From any other
+        thread the message is queued and the executor woken.
+        """
+        if threading.get_ident() != self._thread:
+            self._queued.append((topic, msg))
+            self._guard.trigger()
+        else:
+            self._busy.append(topic.publisher)
+            try:
+                self._deliver(topic, msg)
+            finally:
+                self._busy.pop()
         if topic.latched or publisher.get_subscription_count() > 0:
             dds_publish(msg)
-        self._queue.append((topic, msg))
-        if threading.get_ident() == self._thread:
-            self.drain()
-        else:
+
+    def _deliver(self, topic: _Topic, msg: Any) -> None:
+        for node, callback in topic.subscribers:
+            self._call(node, callback, msg)
+
+    def _call(self, node: Node, callback: Callable[[Any], None], msg: Any) -> None:
+        if self._failure is not None:
+            return  # the container is stopping
+        if node in self._busy:
+            self._deferred.append((node, callback, msg))
             self._guard.trigger()
+            return
+        self._busy.append(node)
+        try:
+            callback(msg)
+        except Exception as exc:  # the container's rule: a raising callback stops it
+            self._failure = exc
+            self._guard.trigger()
+        finally:
+            self._busy.pop()
 
     def drain(self) -> None:
-        """Deliver what is queued, oldest first, on the executor's thread; nested publishes join the queue."""
-        if self._draining or threading.get_ident() != self._thread:
-            return
+        """Deliver, on the executor's thread, what other threads published and what was deferred."""
+        if threading.get_ident() != self._thread or self._draining:
+            return  # a drain further up the stack delivers the rest, in order, once this callback returns
         self._draining = True
         try:
-            while self._queue and self._failure is None:
-                topic, msg = self._queue.popleft()
-                for callback in topic.callbacks:
-                    try:
-                        callback(msg)
-                    except Exception as exc:  # the container's rule: a raising callback stops it
-                        self._failure = exc
-                        self._guard.trigger()
-                        return
+            while self._queued:
+                self._deliver(*self._queued.popleft())
+            for _ in range(len(self._deferred)):  # bounded: a node still busy defers its message again
+                self._call(*self._deferred.popleft())
         finally:
             self._draining = False
 
@@ -136,8 +174,8 @@ def connect(nodes: Sequence[Node]) -> IntraProcess | None:
         _, pub, t = pubs[sub.topic_name]
         if sub.msg_type is not pub.msg_type:
             continue  # not the contract's type: left on DDS (its own checks report it)
-        entry = bus.topics.setdefault(sub.topic_name, _Topic(sub.topic_name, t.latched))
-        entry.callbacks.append(sub.callback)
+        entry = bus.topics.setdefault(sub.topic_name, _Topic(sub.topic_name, t.latched, pubs[sub.topic_name][0]))
+        entry.subscribers.append((node, sub.callback))
         _BUS_OF[sub] = bus
         node.destroy_subscription(sub)
     for name, entry in bus.topics.items():
@@ -152,29 +190,56 @@ def connect(nodes: Sequence[Node]) -> IntraProcess | None:
     return bus
 
 
-def share_clock(nodes: Sequence[Node]) -> int:
+def share_clock(nodes: Sequence[Node]) -> TimeSource | None:
     """One ``/clock`` subscription for every sim-time node of a container, instead of one each.
 
     Every rclpy node's TimeSource subscribes ``/clock`` itself: six takes and six executor callbacks
     per control step in a container of six. Here the first node's TimeSource sets the clocks of
     the others (``TimeSource.attach_clock``, rclpy's API for a clock driven by another node's
-    subscription) and theirs unsubscribe. Returns how many subscriptions were dropped. A node
-    whose ``use_sim_time`` is changed at run time afterwards keeps the clock it had (the container
-    is configured at start).
+    subscription) and theirs unsubscribe. Returns the shared TimeSource (None: fewer than two
+    sim-time nodes). A node whose ``use_sim_time`` is changed at run time afterwards keeps the clock
+    it had (the container is configured at start).
     """
     sources = [(n, getattr(n, "_time_source", None)) for n in nodes]
     active = [(n, ts) for n, ts in sources if isinstance(ts, TimeSource) and ts.ros_time_is_active]
     if len(active) < 2:
-        return 0
+        return None
     _, shared = active[0]
-    dropped = 0
     for node, ts in active[1:]:
         clock = node.get_clock()
         if isinstance(clock, ROSClock):
             ts.detach_node()
             shared.attach_clock(clock)
-            dropped += 1
-    return dropped
+    return shared
+
+
+def drive_clock(nodes: Sequence[Node], source: TimeSource) -> bool:
+    """When the simulator is a member: its ``/clock`` sets the members' clocks as it publishes.
+
+    The publish (on the simulator's loop thread) then sets the members' clocks itself, as the shared
+    subscription's callback would, in the order of ``nodes`` (the executor's: rcl wakes it at the
+    first clock set, so that node's timer is the first served), and still goes on DDS for everyone
+    outside; the shared subscription is dropped. Sim time reaches the members' timers without a DDS
+    hop or an executor wait (rcl wakes the executor when a timer's clock jumps). Returns whether
+    there was such a publisher.
+    """
+    sim = [n for n in nodes if n.get_name() == topics.CLOCK.publisher]
+    pub = next((p for n in sim for p in n.publishers if p.msg_type is Clock), None)
+    if pub is None:
+        return False
+    dds_publish = pub.publish
+    clocks = [c for c in (n.get_clock() for n in nodes) if isinstance(c, ROSClock)]
+
+    def publish(msg: Clock) -> None:
+        t = Time.from_msg(msg.clock)
+        for clock in clocks:  # in the executor's order: rcl wakes it at the first, whose timer runs first
+            clock.set_ros_time_override(t)
+        if pub.get_subscription_count() > 0:
+            dds_publish(msg)
+
+    pub.publish = publish  # type: ignore[method-assign]
+    source.detach_node()  # its subscription: the clock comes from the publish now
+    return True
 
 
 def drain_for(subscription: Any) -> bool:
