@@ -246,3 +246,28 @@ def test_a_callback_that_drains_during_a_drain_takes_the_rest_in_order(graph: An
     ad = [t for what, t in g.events if what == "ad_features"]
     assert vpc == [1.0, 2.0, 3.0] and ad == [1.0, 2.0, 3.0]
     assert drained_inside == [1]
+
+
+def test_the_containers_executor_serves_nodes_in_the_order_they_were_added() -> None:
+    from spiral_avoid.nodes.container import OrderedExecutor
+
+    with Harness() as h:
+        ex = OrderedExecutor(context=h.context)
+        served: list[int] = []
+        nodes = [Node(f"ordered_{i}", context=h.context) for i in range(8)]
+        guards = [n.create_guard_condition(lambda i=i: served.append(i)) for i, n in enumerate(nodes)]
+        try:
+            for n in reversed(nodes):
+                ex.add_node(n)
+            assert ex.get_nodes() == list(reversed(nodes))
+            for g in guards:
+                g.trigger()
+            for _ in range(8):
+                ex.spin_once(timeout_sec=1.0)
+            assert served == list(reversed(range(8)))  # rclpy's set would serve them by address
+            ex.remove_node(nodes[3])
+            assert nodes[3] not in ex.get_nodes() and len(ex.get_nodes()) == 7
+        finally:
+            ex.shutdown()
+            for n in nodes:
+                n.destroy_node()

@@ -50,6 +50,7 @@ from typing import Any
 
 import rclpy
 import rclpy.utilities
+from rclpy.context import Context
 from rclpy.executors import (
     Executor,
     ExternalShutdownException,
@@ -130,10 +131,36 @@ def node_factory(name: str) -> Callable[[], Node]:
     return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
 
 
+class OrderedExecutor(SingleThreadedExecutor):
+    """rclpy's single-threaded executor, serving ready entities node by node in the order the nodes
+    were added. rclpy keeps its nodes in a set, so the order it serves them in (and whether the VPC's
+    timer or the supervisor's runs first in a control period) changed from run to run with the
+    nodes' addresses."""
+
+    def __init__(self, *, context: Context | None = None) -> None:
+        super().__init__(context=context)
+        self._order: list[Node] = []
+
+    def add_node(self, node: Node) -> bool:
+        added = bool(super().add_node(node))
+        if added:
+            self._order.append(node)
+        return added
+
+    def remove_node(self, node: Node) -> None:
+        super().remove_node(node)
+        if node in self._order:
+            self._order.remove(node)
+
+    def get_nodes(self) -> list[Node]:
+        with self._nodes_lock:
+            return [n for n in self._order if n in self._nodes]
+
+
 def make_executor(kind: str) -> Executor:
     if kind == "multi":
         return MultiThreadedExecutor(num_threads=2)
-    return SingleThreadedExecutor()
+    return OrderedExecutor()
 
 
 def raising_node(tb: types.TracebackType | None, nodes: Sequence[Node]) -> str:
