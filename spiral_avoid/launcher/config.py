@@ -47,9 +47,10 @@ COMPOSE_PRESETS: dict[str, tuple[tuple[str, ...], ...]] = {
 """``--compose`` names: no group (one process per node), every node in one process, the four avoidance
 nodes in one process (simulator and bridge separate)."""
 DEFAULT_COMPOSE = "none"
-"""``--compose`` default. ``python -m spiral_avoid.bench.graph --compare-compose`` (README, "Composition"):
-composing saved 13-14 % of the graph's CPU but no composition was better on the jitter and latency tails,
-and a group is one failure domain (it gives up the fail-operational isolation), so one process per node."""
+"""``--compose`` default: one process per node. ``all`` measures best on CPU and on the VPC tick -> wire
+latency (``python -m spiral_avoid.bench.graph --compare-compose all``, README "Measured"), but a group is
+one failure domain and gives up the fail-operational isolation (a live supervisor catching a dead or hung
+avoidance node), which the default keeps."""
 HEARTBEAT_PERIOD_S = 0.1
 """``diagnostics_period_s`` (wall s) the launcher gives the avoidance nodes: their heartbeat."""
 SUPERVISOR_HEARTBEAT_TIMEOUT_S = 0.4
