@@ -377,7 +377,8 @@ def test_a_vpc_controller_that_dies_or_hangs_mid_avoidance_leaves_regular_contro
         code = run.proc.wait(timeout=120)
         assert run.proc.stdout is not None
         rec = json.loads(run.proc.stdout.read().strip().splitlines()[-1])
-        context = f"{json.dumps({k: rec[k] for k in ('status', 'node_failures', 'sim')})}\n{''.join(run.err)[-3000:]}"
+        shown = {k: rec[k] for k in ("status", "nodes_exit_codes", "node_failures", "sim")}
+        context = f"{json.dumps(shown)}\n{''.join(run.err)[-3000:]}"
         assert code == 1 and rec["status"] == "degraded", context  # flown to its end, not clean
         assert rec["sim"]["phase"] == "finished" and rec["duration_s"] == FAIL_DURATION_S, context
         assert rec["sim"]["steps_own_controller"] == "0", context  # offboard on the supervisor's setpoints throughout
@@ -423,7 +424,8 @@ def test_a_dead_supervisor_lets_the_autopilot_fail_safe_to_hold_within_1_2_s(tmp
         code = run.proc.wait(timeout=120)
         assert run.proc.stdout is not None
         rec = json.loads(run.proc.stdout.read().strip().splitlines()[-1])
-        context = f"{json.dumps({k: rec[k] for k in ('status', 'node_failures', 'sim')})}\n{''.join(run.err)[-3000:]}"
+        shown = {k: rec[k] for k in ("status", "nodes_exit_codes", "node_failures", "sim")}
+        context = f"{json.dumps(shown)}\n{''.join(run.err)[-3000:]}"
         assert code == 1 and rec["status"] == "degraded", context
         assert rec["sim"]["phase"] == "finished", context
         (f,) = rec["node_failures"]

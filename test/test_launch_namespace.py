@@ -97,6 +97,10 @@ class GraphProbe:
         try_shutdown(context=self.context)
 
 
+CHECKED_TOPICS = ("camera/bearing", "vehicle/attitude", "setpoint/active", "sim/encounter", "clock")
+"""Topics that must exist under each namespace and not in the root one."""
+
+
 def test_two_namespaced_graphs_in_one_domain_fly_their_own_encounters(tmp_path: Path) -> None:
     refs = {ns: in_process(kind, seed) for ns, (kind, seed) in VEHICLES.items()}
     assert refs["/uav1"][1].decision_branch != refs["/uav2"][1].decision_branch  # cross-talk would show
@@ -117,8 +121,10 @@ def test_two_namespaced_graphs_in_one_domain_fly_their_own_encounters(tmp_path: 
     try:
         # While both fly: every node of each graph under its namespace (polled until all are seen or both exit).
         want = {(n, ns) for n in NODES for ns in VEHICLES}
+        # a node's publishers are discovered after the node itself: poll until both are all seen
+        want_topics = {f"{ns}/{rel}" for rel in CHECKED_TOPICS for ns in VEHICLES}
         deadline = time.monotonic() + TIMEOUT_S
-        while time.monotonic() < deadline and not want <= seen_nodes:
+        while time.monotonic() < deadline and not (want <= seen_nodes and want_topics <= seen_topics):
             seen_nodes |= probe.nodes()
             seen_topics |= probe.topics()
             if all(p.poll() is not None for p in procs.values()):
@@ -137,7 +143,7 @@ def test_two_namespaced_graphs_in_one_domain_fly_their_own_encounters(tmp_path: 
     assert want <= seen_nodes, f"missing from the graph: {sorted(want - seen_nodes)}"
     ours = {(n, ns) for n, ns in seen_nodes if n in NODES}
     assert ours == want, f"a node outside its namespace: {sorted(ours - want)}"
-    for rel in ("camera/bearing", "vehicle/attitude", "setpoint/active", "sim/encounter", "clock"):
+    for rel in CHECKED_TOPICS:
         assert {f"{ns}/{rel}" for ns in VEHICLES} <= seen_topics, (rel, sorted(seen_topics))
         assert f"/{rel}" not in seen_topics, f"/{rel} is in the root namespace"
 

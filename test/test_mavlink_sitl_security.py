@@ -338,11 +338,13 @@ def test_garbage_and_impostors_do_not_take_the_telemetry_away(rig: Rig) -> None:
         rig.fly()
         t0 = time.monotonic()
         fuzz = MavlinkFuzzer(5, spoof_allowed=True)
+        flooded = [0]
 
         def flood(k: int) -> None:
             for _ in range(25):  # 1000 datagrams a second at each port
                 attacker.send(fuzz.datagram().data, rig.offboard_port)
                 attacker.send(fuzz.datagram().data, rig.gcs_port)
+            flooded[0] += 2 * 25
             attacker.send(attacker.enc.heartbeat(mav_type=18, autopilot=8, base_mode=0, custom_mode=0,
                                                  system_status=4), rig.offboard_port)
 
@@ -357,7 +359,10 @@ def test_garbage_and_impostors_do_not_take_the_telemetry_away(rig: Rig) -> None:
             # saw a single 207 ms gap on this VM under the flood, so the bound is 0.5 s, not 0.2 s
             assert max(np.diff(stamps)) < 500
         rig.assert_in_control()
-        assert rig.server.stats.rejected["foreign_peer_datagram"] >= 2 * 25 * 60
+        # every fuzz datagram came from a foreign address (as many as the pump's ticks sent: fewer than
+        # 60 when the machine is busy); a few may still be in flight or dropped by the socket buffer
+        assert flooded[0] >= 2 * 25 * 30
+        assert rig.server.stats.rejected["foreign_peer_datagram"] >= 0.95 * flooded[0]
     finally:
         attacker.close()
 
