@@ -209,7 +209,8 @@ def test_a_signed_server_and_client_fly_the_handshake_and_stream_setpoints(rig: 
     assert all(signature_fields(f) is not None for f in up)
     assert all(signature_fields(f) is not None and signature_fields(f)[0] == 2 for f in down)  # type: ignore[index]
     counts = rig.server.signing_counts()["offboard"]
-    assert counts["signed"] > 40 and sum(v for k, v in counts.items() if k != "signed") == 0, counts
+    # how many went up depends on how soon the vehicle flew THRUST_B (23 on a loaded CI machine, 40+ idle)
+    assert counts["signed"] > 10 and sum(v for k, v in counts.items() if k != "signed") == 0, counts
     d = rig.client.stats.decode
     assert d.signed > 10 and d.signing_rejected == 0
     assert rig.client.attitude is not None and rig.client.local_position is not None  # telemetry got through
