@@ -26,7 +26,7 @@ CHILD = textwrap.dedent("""
     import os, signal, sys, threading, time
     import rclpy
     from rclpy.node import Node
-    from spiral_avoid.nodes.common import run_node
+    from spiral_avoid.nodes.common import StopSignals, run_node
 
     MODE = sys.argv[1]
     PYBIND = "Unable to convert call argument '0' to Python object"
@@ -55,7 +55,7 @@ CHILD = textwrap.dedent("""
                 os.kill(os.getpid(), signal.SIGINT)
                 while True:
                     time.sleep(0.05)
-            if MODE == "cleanup":  # the stop: rclpy shuts down, then destroy_node runs (below)
+            if MODE in ("cleanup", "slow_cleanup"):  # the stop: rclpy shuts down, then destroy_node runs (below)
                 os.kill(os.getpid(), signal.SIGINT)
                 return
             raise AssertionError(MODE)
@@ -66,7 +66,14 @@ CHILD = textwrap.dedent("""
                 os.kill(os.getpid(), signal.SIGINT)
                 time.sleep(0.2)
                 print("destroyed", flush=True)
+            if MODE == "slow_cleanup":  # a stop that takes longer than the report's limit
+                self.slow_part_of_the_stop()
             super().destroy_node()
+
+        def slow_part_of_the_stop(self):
+            time.sleep(1.5)
+
+    StopSignals.STUCK_STOP_REPORT_S = 0.5
 
     sys.exit(run_node(Faulty, argv=[]))
 """)
@@ -89,6 +96,19 @@ def test_signals_during_the_clean_up_are_recorded_not_raised() -> None:
     r = run_child("cleanup")
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr and r.stdout.count("destroyed") == 1, r.stdout + r.stderr
+
+
+def test_a_stop_still_running_after_the_limit_reports_every_thread_and_goes_on() -> None:
+    r = run_child("slow_cleanup")
+    assert r.returncode == 0, r.stderr
+    # faulthandler's dump names the function the stop is stuck in, and comes once
+    assert "slow_part_of_the_stop" in r.stderr and r.stderr.count("most recent call first") >= 1, r.stderr
+    assert r.stderr.count("Timeout (") == 1, r.stderr
+
+
+def test_a_quick_stop_reports_nothing() -> None:
+    r = run_child("cleanup")
+    assert "most recent call first" not in r.stderr, r.stderr
 
 
 def test_the_callback_the_signal_lands_in_runs_to_its_end() -> None:

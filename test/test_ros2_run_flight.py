@@ -59,8 +59,10 @@ def test_nodes_started_one_by_one_fly_the_launchers_encounter(tmp_path: Path) ->
         with Harness() as h:
             diags = h.collect(topics.DIAGNOSTICS, DiagnosticArray)
             for name, cmd in commands.items():
-                procs[name] = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                               start_new_session=True)
+                # stderr to a file: a pipe no one reads fills up (64 KiB) and blocks the node's logging
+                with (tmp_path / f"{name}.stderr").open("wb") as err:
+                    procs[name] = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err,
+                                                   start_new_session=True)
 
             def finished() -> bool:
                 dead = [n for n, p in procs.items() if p.poll() is not None]
@@ -77,7 +79,8 @@ def test_nodes_started_one_by_one_fly_the_launchers_encounter(tmp_path: Path) ->
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
-                pytest.fail(f"{name} did not stop on SIGINT")
+                err = (tmp_path / f"{name}.stderr").read_text(errors="replace")  # a stop stuck 10 s dumps stacks
+                pytest.fail(f"{name} did not stop on SIGINT; its stderr ends:\n{err[-6000:]}")
     assert replay_main([str(tmp_path / "bag"), "--no-bag", "--report", str(tmp_path / "r.json")]) in (0, 1)
     by_hand = json.loads((tmp_path / "r.json").read_text())["recorded"]
     launched = subprocess.run(

@@ -25,6 +25,7 @@ failure one ``[ERROR] <node>: ...`` line on stderr and exit status 2:
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import gc
 import math
 import os
@@ -246,9 +247,14 @@ class StopSignals:
     still runs raises ``KeyboardInterrupt`` as before, so a stuck stop can still be broken; once the
     clean-up has begun (:meth:`cleaning_up`: destroying the node, closing a bag) signals are only
     recorded, so no exception cuts the clean-up short (SIGKILL remains the hard stop).
+
+    A stop that is still running :data:`STUCK_STOP_REPORT_S` after the first signal writes every
+    thread's Python stack to stderr (``faulthandler``, whose watchdog thread needs no GIL, so a
+    deadlocked interpreter still reports), once, and goes on: what hangs a stop is then on record.
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    STUCK_STOP_REPORT_S = 10.0
 
     def __init__(self) -> None:
         self.received: list[int] = []
@@ -267,6 +273,9 @@ class StopSignals:
 
     def _handle(self, signum: int, _frame: object) -> None:
         self.received.append(signum)
+        if len(self.received) == 1 and sys.stderr is not None:
+            with contextlib.suppress(Exception):  # a report is a nicety: never a reason to fail the stop
+                faulthandler.dump_traceback_later(self.STUCK_STOP_REPORT_S, repeat=False, file=sys.stderr)
         if len(self.received) > 1 and not self._cleaning:
             raise KeyboardInterrupt
 
