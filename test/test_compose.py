@@ -179,12 +179,12 @@ def test_raising_node_finds_the_node_whose_method_raised() -> None:
 
 
 IN_PROCESS = {
-    "avoidance": ["/avoidance/features", "/avoidance/reference", "/vpc/output"],
-    "all": ["/avoidance/decision", "/avoidance/features", "/avoidance/reference", "/camera/angular_size",
-            "/camera/bearing", "/setpoint/active", "/supervisor/mode", "/vehicle/attitude", "/vehicle/velocity",
-            "/vpc/output"],
+    "avoidance": ["/avoidance/features", "/vpc/output"],
+    "all": ["/avoidance/features", "/camera/angular_size", "/camera/bearing", "/setpoint/active",
+            "/vehicle/attitude", "/vehicle/velocity", "/vpc/output"],
 }
-"""What each grouping delivers in-process (spiral_avoid.nodes.intra_process): a topic whose publisher is a member."""
+"""What each grouping delivers in-process (spiral_avoid.nodes.intra_process): a stream topic whose publisher is
+a member (the latched ones, reference, decision and mode, stay on DDS)."""
 
 
 @pytest.mark.parametrize("spec", list(IN_PROCESS))

@@ -271,3 +271,78 @@ def test_the_containers_executor_serves_nodes_in_the_order_they_were_added() -> 
             ex.shutdown()
             for n in nodes:
                 n.destroy_node()
+
+
+def _publish_on_a_thread(publish: Callable[[Any], None], msg: Any) -> BaseException | None:
+    """Publish ``msg`` on a thread of its own (as the simulator's loop does); what it raised, if anything."""
+    raised: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            publish(msg)
+        except BaseException as exc:  # the test looks at it
+            raised.append(exc)
+
+    th = threading.Thread(target=run)
+    th.start()
+    th.join()
+    return raised[0] if raised else None
+
+
+def test_a_full_queue_drops_its_oldest_as_a_keep_last_reader_would(graph: Any) -> None:
+    _h, g, bus = graph
+    topic = bus.topics["/" + topics.FEATURES.name]
+    assert topic.depth == 10  # the subscriptions' keep-last depth
+    for t in range(1, 16):
+        assert _publish_on_a_thread(g.features_pub.publish, _msg(float(t))) is None
+    bus.drain()
+    assert [t for what, t in g.events if what == "vpc_features"] == [float(t) for t in range(6, 16)]
+    assert topic.dropped == 5
+
+
+def test_a_drain_delivers_what_was_queued_when_it_began_the_rest_after(graph: Any) -> None:
+    h, g, bus = graph
+
+    def record_and_publish_more(m: JointState) -> None:  # another thread keeps publishing meanwhile
+        g.events.append(("vpc_features", _stamp(m)))
+        if _stamp(m) < 3.0:
+            _publish_on_a_thread(g.features_pub.publish, _msg(_stamp(m) + 1.0))
+
+    topic = bus.topics["/" + topics.FEATURES.name]
+    topic.subscribers[0] = (g.vpc, record_and_publish_more)
+    _publish_on_a_thread(g.features_pub.publish, _msg(1.0))
+    bus.drain()
+    assert [t for what, t in g.events if what == "vpc_features"] == [1.0]  # 2.0 came during the drain
+    assert h.spin_until(lambda: ("vpc_features", 3.0) in g.events)  # the guard condition brings the rest
+    assert [t for what, t in g.events if what == "vpc_features"] == [1.0, 2.0, 3.0]
+
+
+def test_once_closed_publishes_go_on_dds_only_and_a_gone_guard_node_never_raises(graph: Any) -> None:
+    h, g, bus = graph
+    g.fi.destroy_node()  # the node that holds the bus's guard condition, as a stopping container destroys it
+    h.nodes.remove(g.fi)
+    assert _publish_on_a_thread(g.setpoint_pub.publish, _msg(1.0)) is None  # queued; the wake-up is skipped
+    bus.close()
+    assert _publish_on_a_thread(g.setpoint_pub.publish, _msg(2.0)) is None
+    g.setpoint_pub.publish(_msg(3.0))  # on the executor's thread too
+    bus.drain()
+    assert [t for what, t in g.events if what == "bridge_setpoint"] == []
+
+
+def test_latched_topics_stay_on_dds_so_a_message_published_before_the_wiring_still_arrives() -> None:
+    from std_msgs.msg import String
+
+    with Harness() as h:
+        sup = h.add(Node("resolution_supervisor", context=h.context))
+        bridge = h.add(Node("mavlink_bridge", context=h.context))
+        mode_pub = sup.create_publisher(String, topics.MODE.name, topics.qos_for(topics.MODE))
+        mode_pub.publish(String(data="regular"))  # as the supervisor does while it is being built
+        got: list[str] = []
+        bridge.create_subscription(String, topics.MODE.name, lambda m: got.append(m.data),
+                                   topics.subscription_qos(topics.MODE))
+        setpoints = sup.create_publisher(JointState, topics.SETPOINT.name, 10)
+        bridge.create_subscription(JointState, topics.SETPOINT.name, lambda m: None, 10)
+        bus = intra_process.connect([sup, bridge])
+        assert bus is not None and sorted(bus.topics) == ["/setpoint/active"]
+        assert setpoints.get_subscription_count() == 0  # that one did move in-process
+        assert h.spin_until(lambda: got == ["regular"])

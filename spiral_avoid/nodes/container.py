@@ -264,6 +264,7 @@ def run_container(argv: Sequence[str] | None = None) -> int:
     if refused is not None:
         return refused
     nodes: list[Node] = []
+    bus: IntraProcess | None = None
     building = names[0]
     try:
         try:
@@ -284,7 +285,7 @@ def run_container(argv: Sequence[str] | None = None) -> int:
         gc.freeze()  # see run_node: the collector then walks only what the callbacks allocate
         order = control_first(nodes)
         if kind == "single":
-            wire_in_process(order)
+            bus = wire_in_process(order)
         executor = make_executor(kind)
         for node in order:  # rclpy's executors serve ready entities node by node, in this order
             executor.add_node(node)
@@ -293,6 +294,8 @@ def run_container(argv: Sequence[str] | None = None) -> int:
         return 0
     finally:
         STOP.cleaning_up()
+        if bus is not None:
+            bus.close()  # before any node goes: the threads still running publish on DDS only
         destroy(nodes)
         try_shutdown()
 

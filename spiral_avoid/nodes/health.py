@@ -76,7 +76,8 @@ class NodeHealth:
         self._lock = threading.RLock()  # callbacks of several groups may update it concurrently
         self.loop: LoopTiming | None = None
         """The node's control-rate loop timing, reported as ``loop_*`` values (see :meth:`time_loop`)."""
-        self._unheard = IncompatiblePublishers(node, (), lambda text: self._log("qos", text, warn=True))
+        # not rate-limited: IncompatiblePublishers warns once per publisher already
+        self._unheard = IncompatiblePublishers(node, (), lambda text: logger(node).warning(text))
         self._pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS.name, topics.qos_for(topics.DIAGNOSTICS))
         self._timer = node.create_timer(
             period_s, self.publish, callback_group=callback_group, clock=Clock(clock_type=ClockType.STEADY_TIME)

@@ -7,16 +7,17 @@ supervisor -> ``/setpoint/active`` -> bridge -> SET_ATTITUDE_TARGET) that was tw
 several waits: 2.3 ms median from the VPC tick to the wire (``python -m spiral_avoid.bench.graph
 --compare-compose all``).
 
-:func:`connect` wires the nodes of a container after they are built, for every topic of the graph's
-contract (:mod:`.topics`) whose one publisher node is in the container (``/clock``, ``/diagnostics``
-and rclpy's own topics stay on DDS):
+:func:`connect` wires the nodes of a container after they are built, for every stream topic of the
+graph's contract (:mod:`.topics`) whose one publisher node is in the container (``/clock``,
+``/diagnostics``, the latched topics and rclpy's own topics stay on DDS: a latched message published
+while a node was being built, before the wiring, must still reach the others, which DDS's
+transient-local durability does; they are low-rate and off the control tick):
 
 * the subscriptions of the container's nodes to that topic are destroyed on DDS; their callbacks
   (the gated ones, so the frame check and the rate limit of :mod:`.input_gate` still apply) are
   called with the published message object itself;
 * the publisher still publishes on DDS, so bags, ``ros2 topic``, Foxglove and nodes in other
-  processes see exactly what they saw (a stream topic no one outside listens to is not serialised
-  at all; a latched one always is, for late joiners);
+  processes see exactly what they saw (a topic no one outside listens to is not serialised at all);
 * a publisher outside the container on such a topic is not heard inside it: within a composed
   group, a topic that one of its own nodes produces is that node's alone (a rogue publisher of
   ``/setpoint/active`` cannot reach the bridge). The start-up log lists the topics.
@@ -29,8 +30,17 @@ waits for the executor, so no callback is ever re-entered. The in-process delive
 DDS publish: the control path first, observers after. A message published on another thread (the
 simulator's loop, the bridge's MAVLink receiver) is queued and delivered by the executor, woken by a
 guard condition, or earlier by a tick that takes its pending inputs
-(:func:`~.input_history.take_pending`). A delivered callback that raises stops the container as any
-raising callback does (its node is named), not the publisher's callback.
+(:func:`~.input_history.take_pending`; within a delivery already running, that delivery takes them
+in order once the callback returns). Each topic's queue keeps at most its deepest subscription's
+keep-last depth, dropping the oldest as a DDS reader would (logged, at most every 5 s); a drain
+delivers what was queued when it began, so a thread publishing faster than the executor takes
+cannot hold it. A delivered callback that raises stops the container as any raising callback does
+(its node is named), not the publisher's callback. :meth:`IntraProcess.close` (the container's
+stop, before its nodes are destroyed) sends everything on DDS only from then on.
+
+The input gates' flood pause (:mod:`.input_gate`) takes a subscription out of the executor's wait
+set, which in-process delivery does not use: a member publishing a flood still has each message
+checked and counted as dropped by the gate, never queued beyond the depth above.
 
 Sim time: the members share one ``/clock`` subscription (:func:`share_clock`), and when the
 simulator is a member its ``/clock`` publish sets their clocks itself (:func:`drive_clock`).
@@ -41,6 +51,7 @@ callbacks outside their callback groups.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import weakref
 from collections import deque
@@ -49,8 +60,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from rclpy.clock import ROSClock
+from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
 from rclpy.publisher import Publisher
+from rclpy.qos import HistoryPolicy
 from rclpy.subscription import Subscription
 from rclpy.time import Time
 from rclpy.time_source import TimeSource
@@ -60,7 +73,11 @@ from spiral_avoid.nodes import topics
 
 ON_DDS_ONLY = frozenset({topics.CLOCK.name, topics.DIAGNOSTICS.name})
 """Contract topics never delivered in-process: every node's TimeSource takes ``/clock``, and
-``/diagnostics`` has a publisher in every node and in the launcher."""
+``/diagnostics`` has a publisher in every node and in the launcher. Latched topics stay on DDS too
+(see :func:`connect`)."""
+DEFAULT_QUEUE_DEPTH = 100
+"""Messages of one topic queued from other threads, when its subscriptions keep all (KEEP_ALL)."""
+QUEUE_FULL_LOG_PERIOD_S = 5.0
 
 _BUS_OF: weakref.WeakKeyDictionary[Subscription, IntraProcess] = weakref.WeakKeyDictionary()
 
@@ -70,7 +87,13 @@ class _Topic:
     name: str
     latched: bool
     publisher: Node
+    depth: int
+    """How many messages from other threads wait at most (the deepest subscription's keep-last depth)."""
     subscribers: list[tuple[Node, Callable[[Any], None]]] = field(default_factory=list)
+    pending: deque[tuple[int, Any]] = field(default_factory=deque)
+    """(sequence number, message) published on other threads, oldest first; guarded by the bus's lock."""
+    dropped: int = 0
+    """Oldest messages pushed out of a full ``pending``, as a keep-last DDS reader would."""
 
 
 class IntraProcess:
@@ -78,8 +101,14 @@ class IntraProcess:
 
     def __init__(self, guard_node: Node) -> None:
         self._thread = threading.get_ident()
-        self._queued: deque[tuple[_Topic, Any]] = deque()
-        """Published on another thread: delivered by :meth:`drain` on the executor's."""
+        self._lock = threading.Lock()
+        """Guards the topics' ``pending`` queues and the sequence (other threads add, the executor takes)."""
+        self._seq = 0
+        self._queued = 0
+        """Messages in the ``pending`` queues: published on other threads, delivered by :meth:`drain`."""
+        self._closed = False
+        self._logger = guard_node.get_logger()
+        self._dropped_logged: dict[str, int] = {}
         self._deferred: deque[tuple[Node, Callable[[Any], None], Any]] = deque()
         """For a node whose callback was running up the stack when its message came (a cycle)."""
         self._busy: list[Node] = []
@@ -99,9 +128,11 @@ class IntraProcess:
         to a node already running up the stack, whose message waits for the executor. From any other
         thread the message is queued and the executor woken.
         """
-        if threading.get_ident() != self._thread:
-            self._queued.append((topic, msg))
-            self._guard.trigger()
+        if self._closed:
+            pass  # the container is stopping: DDS only
+        elif threading.get_ident() != self._thread:
+            self._enqueue(topic, msg)
+            self._wake()
         else:
             self._busy.append(topic.publisher)
             try:
@@ -110,6 +141,53 @@ class IntraProcess:
                 self._busy.pop()
         if topic.latched or publisher.get_subscription_count() > 0:
             dds_publish(msg)
+
+    def _enqueue(self, topic: _Topic, msg: Any) -> None:
+        """Queue ``msg`` for the executor; a full queue drops its oldest message (keep-last, as DDS would)."""
+        with self._lock:
+            self._seq += 1
+            q = topic.pending
+            if len(q) >= topic.depth:
+                q.popleft()
+                topic.dropped += 1
+            else:
+                self._queued += 1
+            q.append((self._seq, msg))
+
+    def _take_queued(self) -> list[tuple[int, _Topic, Any]]:
+        """Everything queued now, in publication order (what comes in meanwhile waits for the next drain)."""
+        with self._lock:
+            if not self._queued:
+                return []
+            batch = [(seq, t, m) for t in self.topics.values() for seq, m in t.pending]
+            for t in self.topics.values():
+                t.pending.clear()
+            self._queued = 0
+        batch.sort(key=lambda e: e[0])
+        return batch
+
+    def _wake(self) -> None:
+        with contextlib.suppress(InvalidHandle):  # its node destroyed: the container is stopping
+            self._guard.trigger()
+
+    def close(self) -> None:
+        """Stop delivering in-process (the container is stopping): from now on publishes go on DDS only,
+        so the threads still running (the simulator's loop, the bridge's receiver) never touch a
+        destroyed guard condition or callback."""
+        self._closed = True
+        with self._lock:
+            for t in self.topics.values():
+                t.pending.clear()
+            self._queued = 0
+
+    def _report_drops(self) -> None:
+        for t in self.topics.values():
+            if t.dropped > self._dropped_logged.get(t.name, 0):
+                self._dropped_logged[t.name] = t.dropped
+                self._logger.warning(
+                    f"in-process queue of {t.name} full ({t.depth}): {t.dropped} oldest message(s) dropped so far",
+                    throttle_duration_sec=QUEUE_FULL_LOG_PERIOD_S,
+                )
 
     def _deliver(self, topic: _Topic, msg: Any) -> None:
         for node, callback in topic.subscribers:
@@ -120,14 +198,14 @@ class IntraProcess:
             return  # the container is stopping
         if node in self._busy:
             self._deferred.append((node, callback, msg))
-            self._guard.trigger()
+            self._wake()
             return
         self._busy.append(node)
         try:
             callback(msg)
         except Exception as exc:  # the container's rule: a raising callback stops it
             self._failure = exc
-            self._guard.trigger()
+            self._wake()
         finally:
             self._busy.pop()
 
@@ -137,8 +215,11 @@ class IntraProcess:
             return  # a drain further up the stack delivers the rest, in order, once this callback returns
         self._draining = True
         try:
-            while self._queued:
-                self._deliver(*self._queued.popleft())
+            for _seq, topic, msg in self._take_queued():
+                if self._closed:
+                    return
+                self._deliver(topic, msg)
+            self._report_drops()
             for _ in range(len(self._deferred)):  # bounded: a node still busy defers its message again
                 self._call(*self._deferred.popleft())
         finally:
@@ -164,7 +245,7 @@ def connect(nodes: Sequence[Node]) -> IntraProcess | None:
         for pub in node.publishers:
             local = _contract_name(node, pub.topic_name)
             t = contract.get(local)
-            if t is not None and by_name.get(t.publisher) is node:
+            if t is not None and not t.latched and by_name.get(t.publisher) is node:
                 pubs[pub.topic_name] = (node, pub, t)
     subs = [(node, sub) for node in nodes for sub in node.subscriptions if sub.topic_name in pubs]
     if not subs:
@@ -174,7 +255,8 @@ def connect(nodes: Sequence[Node]) -> IntraProcess | None:
         _, pub, t = pubs[sub.topic_name]
         if sub.msg_type is not pub.msg_type:
             continue  # not the contract's type: left on DDS (its own checks report it)
-        entry = bus.topics.setdefault(sub.topic_name, _Topic(sub.topic_name, t.latched, pubs[sub.topic_name][0]))
+        entry = bus.topics.setdefault(sub.topic_name, _Topic(sub.topic_name, t.latched, pubs[sub.topic_name][0], 0))
+        entry.depth = max(entry.depth, _queue_depth(sub))
         entry.subscribers.append((node, sub.callback))
         _BUS_OF[sub] = bus
         node.destroy_subscription(sub)
@@ -190,6 +272,13 @@ def connect(nodes: Sequence[Node]) -> IntraProcess | None:
     return bus
 
 
+def _queue_depth(sub: Subscription) -> int:
+    """What a subscription's reader would have kept: its keep-last depth (:data:`DEFAULT_QUEUE_DEPTH` for keep-all)."""
+    qos = sub.qos_profile
+    keep_last = qos.history == HistoryPolicy.KEEP_LAST
+    return int(qos.depth) if keep_last and qos.depth > 0 else DEFAULT_QUEUE_DEPTH
+
+
 def share_clock(nodes: Sequence[Node]) -> TimeSource | None:
     """One ``/clock`` subscription for every sim-time node of a container, instead of one each.
 
@@ -197,8 +286,10 @@ def share_clock(nodes: Sequence[Node]) -> TimeSource | None:
     per control step in a container of six. Here the first node's TimeSource sets the clocks of
     the others (``TimeSource.attach_clock``, rclpy's API for a clock driven by another node's
     subscription) and theirs unsubscribe. Returns the shared TimeSource (None: fewer than two
-    sim-time nodes). A node whose ``use_sim_time`` is changed at run time afterwards keeps the clock
-    it had (the container is configured at start).
+    sim-time nodes). ``use_sim_time`` is meant to be set at start: changed at run time afterwards, on
+    the first node it switches every member's clock (the shared TimeSource drives them all), on
+    another member only that member's own, and once :func:`drive_clock` took over, setting it back
+    to true brings no ``/clock`` subscription back.
     """
     sources = [(n, getattr(n, "_time_source", None)) for n in nodes]
     active = [(n, ts) for n, ts in sources if isinstance(ts, TimeSource) and ts.ros_time_is_active]
