@@ -94,3 +94,25 @@ def test_a_publisher_that_cannot_reach_an_input_is_on_diagnostics() -> None:
             foreign.destroy_node()
         finally:
             rclpy.shutdown(context=other)
+
+
+def test_a_heartbeat_publisher_the_supervisor_cannot_hear_is_on_its_diagnostics() -> None:
+    """The supervisor watches the avoidance nodes' heartbeats on /diagnostics (reliable): a best-effort
+    reporter would look like a lost node, so it is named."""
+    from spiral_avoid.nodes.resolution_supervisor import ResolutionSupervisorNode
+
+    with Harness() as h:
+        sup = ResolutionSupervisorNode(context=h.context,
+                                       parameter_overrides=sim_time_overrides(diagnostics_period_s=0.1))
+        h.add(sup)
+        diags = h.collect(topics.DIAGNOSTICS, DiagnosticArray)
+        name = node_status_name(sup)
+
+        def value() -> str:
+            return status_value(node_status(diags, name), "incompatible_publishers_diagnostics", "0")
+
+        h.spin_until(lambda: len(diags) >= 3, 3.0)
+        assert value() == "0"  # the probe's and the node's own reporters are heard
+        h.probe.create_publisher(DiagnosticArray, topics.DIAGNOSTICS.name,
+                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        assert h.spin_until(lambda: value() == "1", 5.0)

@@ -284,6 +284,8 @@ class ResolutionSupervisorNode(Node):
             DiagnosticArray, topics.DIAGNOSTICS.name, self.on_diagnostics,
             topics.subscription_qos(topics.DIAGNOSTICS, depth=DIAGNOSTICS_DEPTH),
         )
+        # the watched nodes' heartbeats: one the middleware won't connect would look like a lost node
+        self.health.watch_publishers("diagnostics", self.diagnostics_sub, topics.DIAGNOSTICS.type_name)
         self.liveness_timer = self.create_timer(
             LIVENESS_CHECK_S, self.on_liveness_check, clock=Clock(clock_type=ClockType.STEADY_TIME)
         )
