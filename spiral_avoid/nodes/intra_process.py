@@ -85,7 +85,6 @@ _BUS_OF: weakref.WeakKeyDictionary[Subscription, IntraProcess] = weakref.WeakKey
 @dataclass
 class _Topic:
     name: str
-    latched: bool
     publisher: Node
     depth: int
     """How many messages from other threads wait at most (the deepest subscription's keep-last depth)."""
@@ -104,16 +103,14 @@ class IntraProcess:
         self._lock = threading.Lock()
         """Guards the topics' ``pending`` queues and the sequence (other threads add, the executor takes)."""
         self._seq = 0
-        self._queued = 0
-        """Messages in the ``pending`` queues: published on other threads, delivered by :meth:`drain`."""
         self._closed = False
         self._logger = guard_node.get_logger()
         self._dropped_logged: dict[str, int] = {}
         self._deferred: deque[tuple[Node, Callable[[Any], None], Any]] = deque()
         """For a node whose callback was running up the stack when its message came (a cycle)."""
         self._busy: list[Node] = []
-        self._draining = False
         """Nodes with a callback on the executor thread's stack that delivery knows of."""
+        self._draining = False
         self._failure: BaseException | None = None
         self.topics: dict[str, _Topic] = {}
         self._guard = guard_node.create_guard_condition(self._on_guard)
@@ -121,7 +118,7 @@ class IntraProcess:
     # --- delivery --------------------------------------------------------------------------------
 
     def publish(self, topic: _Topic, dds_publish: Callable[[Any], None], publisher: Publisher, msg: Any) -> None:
-        """Deliver ``msg`` in-process, then publish it on DDS when someone outside listens (always if latched).
+        """Deliver ``msg`` in-process, then publish it on DDS when someone outside listens.
 
         On the executor's thread the subscribers' callbacks run now, each one's own publishes within it
         (so the setpoint reaches the bridge before the supervisor goes on to its other topics), except
@@ -139,7 +136,7 @@ class IntraProcess:
                 self._deliver(topic, msg)
             finally:
                 self._busy.pop()
-        if topic.latched or publisher.get_subscription_count() > 0:
+        if publisher.get_subscription_count() > 0:
             dds_publish(msg)
 
     def _enqueue(self, topic: _Topic, msg: Any) -> None:
@@ -150,19 +147,14 @@ class IntraProcess:
             if len(q) >= topic.depth:
                 q.popleft()
                 topic.dropped += 1
-            else:
-                self._queued += 1
             q.append((self._seq, msg))
 
     def _take_queued(self) -> list[tuple[int, _Topic, Any]]:
         """Everything queued now, in publication order (what comes in meanwhile waits for the next drain)."""
         with self._lock:
-            if not self._queued:
-                return []
             batch = [(seq, t, m) for t in self.topics.values() for seq, m in t.pending]
             for t in self.topics.values():
                 t.pending.clear()
-            self._queued = 0
         batch.sort(key=lambda e: e[0])
         return batch
 
@@ -178,7 +170,6 @@ class IntraProcess:
         with self._lock:
             for t in self.topics.values():
                 t.pending.clear()
-            self._queued = 0
 
     def _report_drops(self) -> None:
         for t in self.topics.values():
@@ -240,28 +231,28 @@ def connect(nodes: Sequence[Node]) -> IntraProcess | None:
     """
     by_name = {n.get_name(): n for n in nodes}
     contract = {t.name: t for t in topics.ALL_TOPICS if t.name not in ON_DDS_ONLY}
-    pubs: dict[str, tuple[Node, Publisher, topics.Topic]] = {}
+    pubs: dict[str, tuple[Node, Publisher]] = {}
     for node in nodes:
         for pub in node.publishers:
             local = _contract_name(node, pub.topic_name)
             t = contract.get(local)
             if t is not None and not t.latched and by_name.get(t.publisher) is node:
-                pubs[pub.topic_name] = (node, pub, t)
+                pubs[pub.topic_name] = (node, pub)
     subs = [(node, sub) for node in nodes for sub in node.subscriptions if sub.topic_name in pubs]
     if not subs:
         return None
     bus = IntraProcess(nodes[0])
     for node, sub in subs:
-        _, pub, t = pubs[sub.topic_name]
+        publisher_node, pub = pubs[sub.topic_name]
         if sub.msg_type is not pub.msg_type:
             continue  # not the contract's type: left on DDS (its own checks report it)
-        entry = bus.topics.setdefault(sub.topic_name, _Topic(sub.topic_name, t.latched, pubs[sub.topic_name][0], 0))
+        entry = bus.topics.setdefault(sub.topic_name, _Topic(sub.topic_name, publisher_node, 0))
         entry.depth = max(entry.depth, _queue_depth(sub))
         entry.subscribers.append((node, sub.callback))
         _BUS_OF[sub] = bus
         node.destroy_subscription(sub)
     for name, entry in bus.topics.items():
-        _, pub, _t = pubs[name]
+        _, pub = pubs[name]
         dds_publish = pub.publish
 
         def publish(msg: Any, entry: _Topic = entry, dds: Callable[[Any], None] = dds_publish,
