@@ -105,6 +105,27 @@ def test_vpc_stage_labels_every_output_it_must_not_fly(
         assert math.isfinite(out.j_s)  # a fallback of a usable state still carries a finite J_s (its roll-out's)
 
 
+@pytest.mark.parametrize(
+    ("case", "sigma"),
+    [("at the pole sigma = 0 (the prediction's clamp)", 0.0), ("at the pole sigma = pi", math.pi),
+     ("just inside the pole tolerance", 1e-9)],
+)
+def test_vpc_stage_fallback_at_a_pole_is_publishable(
+    vpc_cfg: VPCConfig, shared_vpc: SphericalVPC, case: str, sigma: float
+) -> None:
+    """eq. (25) divides by sin(sigma): the fallback's roll-out, headings and J_s* must stay finite there,
+    or the node refuses the message (a lost output, not a labelled fallback)."""
+    shared_vpc.reset()
+    stage = VPCStage(vpc_cfg, vpc=shared_vpc)
+    step = stage.solve(VPCInput(1.0, REF, 0.3, 0.2, 0.01, sigma, 0.4, True))
+    out, res = step.output, step.result
+    assert res.fallback and "pole" in res.reason, case
+    assert out.fallback, case
+    assert math.isfinite(out.j_s) and all(map(math.isfinite, out.headings)), (case, out)
+    assert res.predicted_states[0].tolist() == [0.3, 0.2, 0.01, sigma, 0.4]  # the state as measured
+    assert all(math.isfinite(v) for v in res.predicted_states.ravel()), case
+
+
 def test_a_new_reference_restarts_the_controller_cold(vpc_cfg: VPCConfig, shared_vpc: SphericalVPC) -> None:
     stage = fed_stage(vpc_cfg, shared_vpc)
     first = stage.step(1.05)

@@ -749,8 +749,13 @@ class SphericalVPC:
         states = np.full((N + 1, NX), np.nan)
         if xa is not None:
             states[0] = xa
+            # eq. (25) divides by sin(sigma): at a pole (the feature prediction clamps sigma to [0, pi])
+            # the roll-out starts POLE_TOLERANCE inside, so its states and J_s* stay finite.
+            x = xa.copy()
+            x[3] = min(max(float(x[3]), POLE_TOLERANCE), math.pi - POLE_TOLERANCE)
             with np.errstate(all="ignore"):
                 for k in range(N):
-                    states[k + 1] = vpc_step(states[k], controls[k], self.cfg)
+                    x = vpc_step(x, controls[k], self.cfg)
+                    states[k + 1] = x
         stats = SolveStats(time.perf_counter() - t0, iterations, status, False)
         return VPCResult(controls[0].copy(), math.nan, states, controls, stats, True, reason)
