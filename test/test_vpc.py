@@ -401,6 +401,9 @@ def test_bench_json_is_one_object(capfd: pytest.CaptureFixture[str]) -> None:
     for solver in ("vpc", "ipopt"):
         assert data[solver]["median_ms"] > 0.0 and data[solver]["p99_ms"] >= data[solver]["median_ms"]
     assert 0.0 <= data["cost_rel_diff_max"] < 1e-3
+    paced = data["vpc_paced"]  # the same loop at T_s: a reset controller solves the very same problems
+    assert paced["same_commands"] is True
+    assert paced["p99_ms"] >= paced["median_ms"] > 0.0 and paced["period_s"] == 0.025
 
 
 # -- degenerate solves and solver output -----------------------------------------------------------

@@ -1,6 +1,6 @@
 """VPC solve-time benchmark: the project's solver against CasADi + IPOPT on the identical problem.
 
-``python -m spiral_avoid.bench.vpc [--quick | --steps N] [--json] [--no-jit]``
+``python -m spiral_avoid.bench.vpc [--quick | --steps N] [--json] [--no-jit] [--no-paced]``
 
 Runs a closed loop on the VPC's own model (:func:`~spiral_avoid.core.vpc_model.vpc_step`) from
 ``x0 = [0, 0, 0, pi/2, 0]`` (features s0 = [90 deg, 0]) with sigma* = 70 deg and gamma* cycling
@@ -13,6 +13,14 @@ around the Python ``step()`` call of each; the statistics are over the warm-star
 cold start, is reported separately). Targets (issue 10): VPC p99 <= 0.3 ms, VPC median >= 10x faster than
 IPOPT's, and J_s* within 1e-3 relative of IPOPT's wherever both converged. Exit status 0 when all targets pass,
 1 otherwise.
+
+Then, unless ``--no-paced``, the VPC flies the same loop again, reset, one step per control period
+(sleeping to each deadline on the monotonic clock, as the node's timer paces it): the same problems
+(a reset controller repeats its run bit for bit, checked), timed as the flight computer meets them.
+Reported beside the back-to-back numbers, not a target: on the project's 2-CPU VM a step that comes
+every 25 ms costs several times a back-to-back one (median 0.72 against 0.08 ms). The solver's code
+has left the CPU's caches: a solve of another controller instance just before the timed one brings
+it back to about 0.26 ms, spinning the CPU for 0.7 ms instead does not (0.66 ms).
 """
 
 from __future__ import annotations
@@ -61,7 +69,31 @@ def _summary(times_s: list[float], iterations: list[int], converged: int) -> dic
     }
 
 
-def run(steps: int, *, segment: int = 120, jit: bool = True) -> dict[str, Any]:
+def paced(
+    vpc: SphericalVPC, cfg: VPCConfig, refs: list[tuple[float, float]], x0: np.ndarray, expected: list[np.ndarray]
+) -> tuple[list[float], list[int], bool]:
+    """The loop of ``refs`` from ``x0`` again, reset, one step per ``cfg.control_period_s``: (wall time
+    of each step (s), SQP iterations, whether every command equals ``expected``'s)."""
+    vpc.reset()
+    period = cfg.control_period_s
+    x = x0.copy()
+    times: list[float] = []
+    iters: list[int] = []
+    same = True
+    due = time.monotonic()
+    for s_ref, u_expected in zip(refs, expected, strict=True):
+        due += period
+        time.sleep(max(0.0, due - time.monotonic()))
+        ts = time.perf_counter()
+        r = vpc.step(x, s_ref)
+        times.append(time.perf_counter() - ts)
+        iters.append(r.stats.iterations)
+        same = same and bool(np.array_equal(r.u, u_expected))
+        x = np.asarray(vpc_step(x, r.u, cfg), dtype=float)
+    return times, iters, same
+
+
+def run(steps: int, *, segment: int = 120, jit: bool = True, pace: bool = True) -> dict[str, Any]:
     """Run the benchmark; returns the result dictionary printed by :func:`main`."""
     cfg = VPCConfig.from_params(load_params()["vpc_controller"])
     load_before = _loadavg()
@@ -95,6 +127,12 @@ def run(steps: int, *, segment: int = 120, jit: bool = True) -> dict[str, Any]:
         t_vpc.append(time.perf_counter() - ts)
         results.append(r)
         x = np.asarray(vpc_step(x, r.u, cfg), dtype=float)
+    paced_s: dict[str, Any] | None = None
+    if pace:
+        gc.collect()
+        pt, pit, same = paced(vpc, cfg, [v[1] for v in visited], visited[0][0], [r.u for r in results])
+        paced_s = {**_summary(pt[1:] if steps > 1 else pt, pit[1:] if steps > 1 else pit, steps),
+                   "period_s": cfg.control_period_s, "same_commands": same}
     gc.collect()
     for (xk, s_ref), r in zip(visited, results, strict=True):
         ts = time.perf_counter()
@@ -126,6 +164,7 @@ def run(steps: int, *, segment: int = 120, jit: bool = True) -> dict[str, Any]:
     return {
         "vpc": vpc_s,
         "ipopt": ipopt_s,
+        "vpc_paced": paced_s,
         "cost_rel_diff_max": rel_max,
         "cost_abs_diff_max": abs_max,
         "compared_steps": compared,
@@ -177,9 +216,16 @@ def _report(res: dict[str, Any]) -> str:
             f"{name:34s} {s['median_ms']:10.3f} {s['p99_ms']:8.3f} {s['min_ms']:8.3f} {s['max_ms']:8.3f} "
             f"{s['mean_iterations']:6.2f} {s['converged']:>5d}/{n:<4d}"
         )
+    p = res.get("vpc_paced")
+    if p is not None:
+        lines.append(
+            f"{'VPC again, paced at T_s':34s} {p['median_ms']:10.3f} {p['p99_ms']:8.3f} {p['min_ms']:8.3f} "
+            f"{p['max_ms']:8.3f} {p['mean_iterations']:6.2f}  one step per {p['period_s'] * 1e3:g} ms, commands "
+            + ("identical" if p["same_commands"] else "DIFFERENT (not the same problems)")
+        )
     lines.append(
         f"(timings over the {max(n - 1, 1)} warm-started steps; cold first step: VPC {v['cold_start_ms']:.3f} ms, "
-        f"IPOPT {i['cold_start_ms']:.3f} ms; converged counts all {n} steps)"
+        f"IPOPT {i['cold_start_ms']:.3f} ms; converged counts all {n} steps; the paced row is no target)"
     )
     t = res["targets"]
 
@@ -210,12 +256,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help=f"closed-loop steps (default {DEFAULT_STEPS})")
     ap.add_argument("--segment", type=int, default=120, help="steps per reference (default 120 = 3 s)")
     ap.add_argument("--no-jit", action="store_true", help="interpreted oracles (no compiled C) for the VPC")
+    ap.add_argument("--no-paced", action="store_true", help="skip the loop paced at T_s (steps x T_s of wall time)")
     ap.add_argument("--json", action="store_true", help="print exactly one JSON object")
     args = ap.parse_args(argv)
     steps = args.steps if args.steps is not None else (QUICK_STEPS if args.quick else DEFAULT_STEPS)
     if steps < 1 or args.segment < 1:
         ap.error("--steps and --segment must be >= 1")
-    res = run(steps, segment=args.segment, jit=not args.no_jit)
+    res = run(steps, segment=args.segment, jit=not args.no_jit, pace=not args.no_paced)
     if args.json:
         print(json.dumps(res, sort_keys=True))
     else:
