@@ -21,7 +21,7 @@ from std_msgs.msg import Float64, String
 
 from spiral_avoid.nodes import topics
 from spiral_avoid.nodes.naming import node_status_name
-from spiral_avoid.nodes.qos_events import drop_qos_event_handlers, incompatibility
+from spiral_avoid.nodes.qos_events import IncompatiblePublishers, Input, drop_qos_event_handlers, incompatibility
 from spiral_avoid.nodes.vpc_controller import VPCControllerNode
 
 
@@ -116,3 +116,21 @@ def test_a_heartbeat_publisher_the_supervisor_cannot_hear_is_on_its_diagnostics(
         h.probe.create_publisher(DiagnosticArray, topics.DIAGNOSTICS.name,
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
         assert h.spin_until(lambda: value() == "1", 5.0)
+
+
+def test_each_incompatible_publisher_is_warned_once_and_forgotten_when_it_leaves() -> None:
+    """Memory follows the publishers present: a domain whose publishers come and go cannot grow it."""
+    with Harness() as h:
+        node = h.add(Node("qos_events_watcher", context=h.context))
+        sub = node.create_subscription(JointState, "qos_events_ref", lambda _m: None,
+                                       topics.subscription_qos(topics.REFERENCE))
+        warnings: list[str] = []
+        watch = IncompatiblePublishers(node, [Input("reference", sub, "sensor_msgs/msg/JointState")], warnings.append)
+        for round_ in range(3):  # a volatile publisher of a latched input appears, stays, leaves
+            pub = h.probe.create_publisher(JointState, "qos_events_ref", _reference_qos_volatile())
+            assert h.spin_until(lambda: watch.check()["reference"] == 1, 5.0), round_
+            assert watch.check()["reference"] == 1  # still there: no second warning
+            assert len(warnings) == round_ + 1 and "not heard" in warnings[-1]
+            h.probe.destroy_publisher(pub)
+            assert h.spin_until(lambda: watch.check()["reference"] == 0, 5.0), round_
+            assert watch._warned == set()  # forgotten: a new one (another gid) is warned about again

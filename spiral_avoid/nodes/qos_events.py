@@ -70,6 +70,8 @@ class IncompatiblePublishers:
         self.inputs = tuple(inputs)
         self.warn = warn
         self._warned: set[tuple[str, bytes]] = set()
+        """(input, endpoint gid) of the incompatible publishers found at the last check, each warned about once.
+        Only those still there are kept, so churning publishers cannot grow it."""
         self._counts: dict[str, int] = {}
         self._next_check = -math.inf
 
@@ -81,6 +83,7 @@ class IncompatiblePublishers:
                 return self._counts
             self._next_check = wall_s + CHECK_PERIOD_S
         counts: dict[str, int] = {}
+        present: set[tuple[str, bytes]] = set()
         for inp in self.inputs:
             try:
                 topic = inp.subscription.topic_name
@@ -95,11 +98,12 @@ class IncompatiblePublishers:
                     continue
                 n += 1
                 key = (inp.name, bytes(info.endpoint_gid))
+                present.add(key)
                 if key not in self._warned:
-                    self._warned.add(key)
                     self.warn(f"publisher {info.node_namespace.rstrip('/')}/{info.node_name} on '{topic}' "
                               f"is not heard: {why}")
             counts[inp.name] = n
+        self._warned = present  # a publisher that left is forgotten (warned again if it comes back)
         self._counts = counts
         return counts
 
