@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from spiral_avoid.nodes.loop_timing import BIN_S, LoopTiming
+from spiral_avoid.nodes.loop_timing import BIN_S, N_BINS, LoopTiming
 
 T = 0.025
 
@@ -162,3 +162,15 @@ def test_a_failing_last_flush_is_recorded_not_raised() -> None:
     lt.tick(0.0, 0.0)
     lt.close()
     assert "Input/output error" in lt.trace_error
+
+
+def test_a_deviation_beyond_the_histogram_reads_as_the_max() -> None:
+    """The last bin holds everything from (N_BINS - 1) bins up: its only bound is the largest deviation."""
+    lt = LoopTiming(T)
+    walls = {k: k * T for k in range(200)}
+    walls[100] += 0.25  # 250 ms late: past the histogram's 100 ms
+    feed(lt, walls)
+    p50, p99, p100 = lt.percentiles_s(50.0, 99.0, 100.0)
+    assert p50 == pytest.approx(1 * BIN_S)  # the on-time intervals: bin 0
+    assert p99 == p100 == lt.max_s == pytest.approx(0.25, abs=2e-3)
+    assert lt.counts[N_BINS - 1] == 2  # the late interval and the one after it

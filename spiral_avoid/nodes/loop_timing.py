@@ -24,6 +24,8 @@ import math
 from pathlib import Path
 from typing import TextIO
 
+import numpy as np
+
 BIN_S = 1e-5
 """Histogram bin width, s."""
 N_BINS = 10_000
@@ -41,7 +43,7 @@ class LoopTiming:
         if not (math.isfinite(period_s) and period_s > 0.0):
             raise ValueError(f"period_s must be a positive number of seconds, got {period_s!r}")
         self.period_s = float(period_s)
-        self.counts = [0] * N_BINS
+        self.counts = np.zeros(N_BINS, dtype=np.int64)
         self.intervals = 0
         """Intervals between consecutive instants measured."""
         self.ticks = 0
@@ -119,25 +121,21 @@ class LoopTiming:
     def percentiles_s(self, *qs: float) -> list[float]:
         """The ``q``-th percentiles (0..100) of the deviations, s (upper edge of the bin); NaN before any.
 
-        One pass over the occupied bins (those up to the largest deviation), so it is cheap enough to
-        run at every diagnostics report.
+        One cumulative sum over the occupied bins (those up to the largest deviation), in numpy: cheap
+        enough for every heartbeat (a Python loop over them took 0.2-0.3 ms once the worst deviation
+        was 17 ms, the larger part of a heartbeat's cost).
         """
         if self.intervals == 0:
             return [math.nan] * len(qs)
-        ranks = [max(1, math.ceil(q * self.intervals / 100.0 - 1e-9)) for q in qs]  # nearest rank
-        out: list[float | None] = [None] * len(qs)
         last_bin = min(N_BINS - 1, int(self.max_s / BIN_S))
-        todo = len(ranks)
-        seen = 0
-        for i in range(last_bin + 1):
-            seen += self.counts[i]
-            for j, rank in enumerate(ranks):
-                if out[j] is None and seen >= rank:  # the overflow bin's only bound is the max
-                    out[j] = self.max_s if i == N_BINS - 1 else min((i + 1) * BIN_S, self.max_s)
-                    todo -= 1
-            if not todo:
-                break
-        return [self.max_s if v is None else v for v in out]
+        cum = np.cumsum(self.counts[: last_bin + 1])
+        out: list[float] = []
+        for q in qs:
+            rank = max(1, math.ceil(q * self.intervals / 100.0 - 1e-9))  # nearest rank
+            i = int(np.searchsorted(cum, rank))  # the first bin whose cumulative count reaches it
+            # the overflow bin's only bound is the max
+            out.append(self.max_s if i > last_bin or i == N_BINS - 1 else min((i + 1) * BIN_S, self.max_s))
+        return out
 
     def summary(self) -> dict[str, str]:
         """Diagnostics key-values: ``loop_jitter_{p50,p99,max}_ms``, ``loop_intervals``, ``loop_ticks_missed``."""
