@@ -79,7 +79,7 @@ def test_repeats_jumps_back_and_non_finite_ticks_count_nothing() -> None:
 def test_percentiles_are_nearest_rank_upper_bin_edges() -> None:
     lt = LoopTiming(T)
     for i in range(100):  # one deviation in each of the bins 0..99 (10 us wide)
-        lt.counts[i] = 1
+        lt._count(i)
     lt.intervals, lt.max_s = 100, 99.5 * BIN_S
     p1, p50, p99, p100 = lt.percentiles_s(1.0, 50.0, 99.0, 100.0)
     assert p1 == pytest.approx(1 * BIN_S)  # rank 1: bin 0, upper edge

@@ -24,12 +24,12 @@ import math
 from pathlib import Path
 from typing import TextIO
 
-import numpy as np
-
 BIN_S = 1e-5
 """Histogram bin width, s."""
 N_BINS = 10_000
 """Bins; the last one also holds every deviation of ``(N_BINS - 1) * BIN_S`` or more."""
+BLOCK = 100
+"""Bins per block of the percentile walk (``N_BINS`` is a multiple)."""
 
 
 class LoopTiming:
@@ -43,7 +43,9 @@ class LoopTiming:
         if not (math.isfinite(period_s) and period_s > 0.0):
             raise ValueError(f"period_s must be a positive number of seconds, got {period_s!r}")
         self.period_s = float(period_s)
-        self.counts = np.zeros(N_BINS, dtype=np.int64)
+        self.counts = [0] * N_BINS
+        self.blocks = [0] * (N_BINS // BLOCK)
+        """Deviations per block of :data:`BLOCK` consecutive bins."""
         self.intervals = 0
         """Intervals between consecutive instants measured."""
         self.ticks = 0
@@ -111,7 +113,7 @@ class LoopTiming:
         nominal = (wall_s - self._run_wall0) / (k - self._run_k0)
         dev = abs(interval - nominal)
         self.max_s = max(self.max_s, dev)
-        self.counts[min(N_BINS - 1, int(dev / BIN_S))] += 1
+        self._count(min(N_BINS - 1, int(dev / BIN_S)))
         self.intervals += 1
 
     def _start_run(self, k: int, wall_s: float) -> None:
@@ -121,21 +123,35 @@ class LoopTiming:
     def percentiles_s(self, *qs: float) -> list[float]:
         """The ``q``-th percentiles (0..100) of the deviations, s (upper edge of the bin); NaN before any.
 
-        One cumulative sum over the occupied bins (those up to the largest deviation), in numpy: cheap
-        enough for every heartbeat (a Python loop over them took 0.2-0.3 ms once the worst deviation
-        was 17 ms, the larger part of a heartbeat's cost).
+        Each one walks the blocks of :data:`BLOCK` bins, then the bins of its block: at most
+        ``N_BINS / BLOCK + BLOCK`` steps. Every heartbeat reads it (10 Hz in the launched graph); a walk
+        of every bin up to the worst deviation's took 70-170 us once that was 17 ms. Plain Python on
+        purpose: a numpy ``cumsum`` of that size releases the GIL, and in a container every release
+        lets another thread in before the executor gets it back.
         """
         if self.intervals == 0:
             return [math.nan] * len(qs)
-        last_bin = min(N_BINS - 1, int(self.max_s / BIN_S))
-        cum = np.cumsum(self.counts[: last_bin + 1])
-        out: list[float] = []
-        for q in qs:
-            rank = max(1, math.ceil(q * self.intervals / 100.0 - 1e-9))  # nearest rank
-            i = int(np.searchsorted(cum, rank))  # the first bin whose cumulative count reaches it
-            # the overflow bin's only bound is the max
-            out.append(self.max_s if i > last_bin or i == N_BINS - 1 else min((i + 1) * BIN_S, self.max_s))
-        return out
+        return [self._percentile(max(1, math.ceil(q * self.intervals / 100.0 - 1e-9))) for q in qs]  # nearest rank
+
+    def _percentile(self, rank: int) -> float:
+        """Upper edge (s) of the bin holding the ``rank``-th smallest deviation (the max for the last bin)."""
+        seen = 0
+        blocks = self.blocks
+        for b, n in enumerate(blocks):
+            if seen + n >= rank:
+                counts = self.counts
+                for i in range(b * BLOCK, (b + 1) * BLOCK):
+                    seen += counts[i]
+                    if seen >= rank:  # the overflow bin's only bound is the max
+                        return self.max_s if i == N_BINS - 1 else min((i + 1) * BIN_S, self.max_s)
+                break
+            seen += n
+        return self.max_s
+
+    def _count(self, i: int) -> None:
+        """One deviation in bin ``i``."""
+        self.counts[i] += 1
+        self.blocks[i // BLOCK] += 1
 
     def summary(self) -> dict[str, str]:
         """Diagnostics key-values: ``loop_jitter_{p50,p99,max}_ms``, ``loop_intervals``, ``loop_ticks_missed``."""
