@@ -15,11 +15,6 @@ rclpy's own ``qos_check_compatible`` (the rule the middleware applies) and its t
 warning once per new incompatible publisher (as rclpy's default handler did) and counts them on
 ``/diagnostics`` (``incompatible_publishers_<input>``). Publishers lose nothing a user saw: the
 subscriber side of an incompatible pair (this project's nodes, ``ros2 topic echo``, rosbag2) warns.
-
-A topic whose publishers in the graph (``count_publishers``) are as many as the subscription has
-matched (``get_publisher_count``) has none that is incompatible, and is not looked up further: two
-counts (~10 us) instead of the publishers' records (~75 us a topic) and a QoS check of each. Blind
-spot: a writer that matched without being counted in the graph would hide as many incompatible ones.
 """
 
 from __future__ import annotations
@@ -94,11 +89,6 @@ class IncompatiblePublishers:
                 topic = inp.subscription.topic_name
             except InvalidHandle:  # destroyed (a container delivers it in-process now): nothing to match
                 self.inputs = tuple(i for i in self.inputs if i is not inp)
-                continue
-            # Every publisher in the graph matched (the usual case): none is incompatible. Two counts,
-            # ~10 us, instead of the publishers' full records (~75 us per topic) and a QoS check of each.
-            if self.node.count_publishers(topic) == inp.subscription.get_publisher_count():
-                counts[inp.name] = 0
                 continue
             sub_qos = inp.subscription.qos_profile
             n = 0
