@@ -403,7 +403,30 @@ def test_bench_json_is_one_object(capfd: pytest.CaptureFixture[str]) -> None:
     assert 0.0 <= data["cost_rel_diff_max"] < 1e-3
     paced = data["vpc_paced"]  # the same loop at T_s: a reset controller solves the very same problems
     assert paced["same_commands"] is True
+    assert paced["converged"] == data["vpc"]["converged"]
     assert paced["p99_ms"] >= paced["median_ms"] > 0.0 and paced["period_s"] == 0.025
+
+
+def test_paced_loop_sleeps_to_each_period_and_tells_other_commands_apart(
+    cfg: VPCConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    v = SphericalVPC(cfg)
+    refs = [(SIGMA_REF, 1.0)] * 4
+    expected = []
+    x = X0.copy()
+    for s_ref in refs:
+        r = v.step(x, s_ref)
+        expected.append(r.u)
+        x = vpc_step(x, r.u, cfg)
+    sleeps: list[float] = []
+    real_sleep = bench.time.sleep
+    monkeypatch.setattr(bench.time, "sleep", lambda s: (sleeps.append(s), real_sleep(s)))
+    times, _, converged, same = bench.paced(v, cfg, refs, X0, expected)
+    assert same and converged == 4 and len(times) == 4
+    assert len(sleeps) == 4 and all(0.0 <= s <= cfg.control_period_s + 1e-3 for s in sleeps)
+    assert sum(sleeps) > 2 * cfg.control_period_s  # it paced (each step takes far less than a period)
+    _, _, _, same = bench.paced(v, cfg, refs, X0, [expected[0], expected[1] + 1e-3, *expected[2:]])
+    assert same is False
 
 
 # -- degenerate solves and solver output -----------------------------------------------------------
@@ -447,6 +470,27 @@ def test_state_outside_the_envelope_is_a_degenerate_fallback(
     np.testing.assert_array_equal(a.u, fa.u)
     np.testing.assert_array_equal(b.u, fb.u)
     assert b.cost == fb.cost
+
+
+@pytest.mark.parametrize(
+    ("sigma", "start"),
+    [(1.5, 1.5), (-0.5, -0.5), (3.5, 3.5),  # off a pole: the roll-out is the model's, from the state itself
+     (0.0, vpc_module.POLE_TOLERANCE), (math.pi, math.pi - vpc_module.POLE_TOLERANCE)],  # at one: just off it
+)
+def test_fallback_prediction_is_the_model_roll_out_of_its_controls(
+    vpc: SphericalVPC, cfg: VPCConfig, sigma: float, start: float
+) -> None:
+    x = np.array([1e3, 0.0, 0.0, sigma, 0.3])  # |z_dot| outside the envelope (or sigma at a pole): a fallback
+    res = vpc.step(x, (SIGMA_REF, 0.3))
+    assert res.fallback
+    states, controls = res.predicted_states, res.predicted_controls
+    np.testing.assert_array_equal(states[0], x)  # row 0: the state as given
+    first = x.copy()
+    first[3] = start
+    np.testing.assert_array_equal(states[1], vpc_step(first, controls[0], cfg))
+    for k in range(1, cfg.horizon):
+        np.testing.assert_array_equal(states[k + 1], vpc_step(states[k], controls[k], cfg))
+    assert np.all(np.isfinite(states))
 
 
 def test_edge_of_the_envelope_is_solved(vpc: SphericalVPC, cfg: VPCConfig) -> None:

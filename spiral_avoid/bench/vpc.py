@@ -71,26 +71,30 @@ def _summary(times_s: list[float], iterations: list[int], converged: int) -> dic
 
 def paced(
     vpc: SphericalVPC, cfg: VPCConfig, refs: list[tuple[float, float]], x0: np.ndarray, expected: list[np.ndarray]
-) -> tuple[list[float], list[int], bool]:
+) -> tuple[list[float], list[int], int, bool]:
     """The loop of ``refs`` from ``x0`` again, reset, one step per ``cfg.control_period_s``: (wall time
-    of each step (s), SQP iterations, whether every command equals ``expected``'s)."""
+    of each step (s), SQP iterations, steps converged, whether every command equals ``expected``'s).
+    A step that comes late does not bring the next ones closer (as an rcl timer skips missed periods)."""
     vpc.reset()
     period = cfg.control_period_s
     x = x0.copy()
     times: list[float] = []
     iters: list[int] = []
+    converged = 0
     same = True
     due = time.monotonic()
     for s_ref, u_expected in zip(refs, expected, strict=True):
         due += period
         time.sleep(max(0.0, due - time.monotonic()))
+        due = max(due, time.monotonic())  # late (a stall): the schedule restarts from now, no catch-up burst
         ts = time.perf_counter()
         r = vpc.step(x, s_ref)
         times.append(time.perf_counter() - ts)
         iters.append(r.stats.iterations)
+        converged += r.stats.success
         same = same and bool(np.array_equal(r.u, u_expected))
         x = np.asarray(vpc_step(x, r.u, cfg), dtype=float)
-    return times, iters, same
+    return times, iters, converged, same
 
 
 def run(steps: int, *, segment: int = 120, jit: bool = True, pace: bool = True) -> dict[str, Any]:
@@ -130,8 +134,8 @@ def run(steps: int, *, segment: int = 120, jit: bool = True, pace: bool = True) 
     paced_s: dict[str, Any] | None = None
     if pace:
         gc.collect()
-        pt, pit, same = paced(vpc, cfg, [v[1] for v in visited], visited[0][0], [r.u for r in results])
-        paced_s = {**_summary(pt[1:] if steps > 1 else pt, pit[1:] if steps > 1 else pit, steps),
+        pt, pit, p_ok, same = paced(vpc, cfg, [v[1] for v in visited], visited[0][0], [r.u for r in results])
+        paced_s = {**_summary(pt[1:] if steps > 1 else pt, pit[1:] if steps > 1 else pit, p_ok),
                    "period_s": cfg.control_period_s, "same_commands": same}
     gc.collect()
     for (xk, s_ref), r in zip(visited, results, strict=True):

@@ -169,7 +169,8 @@ class VPCResult:
     ``stats.status`` :data:`DEGENERATE_STATUS`); ``reason`` then says why
     ("" otherwise), ``u`` is the previous plan's next control (else hover thrust m g clamped to the
     thrust bounds, Omega = 0), the predictions are the roll-out of the fallback controls (NaN when
-    the state itself is unusable).
+    the state itself is unusable; at a pole, from sigma moved ``POLE_TOLERANCE`` off it, row 0 still
+    the measured state).
     """
 
     u: FloatArray
@@ -750,9 +751,12 @@ class SphericalVPC:
         if xa is not None:
             states[0] = xa
             # eq. (25) divides by sin(sigma): at a pole (the feature prediction clamps sigma to [0, pi])
-            # the roll-out starts POLE_TOLERANCE inside, so its states and J_s* stay finite.
+            # the roll-out starts POLE_TOLERANCE off it, towards the sphere's inside, so its states and
+            # J_s* stay finite. Anywhere else it is the model's roll-out from the state itself.
             x = xa.copy()
-            x[3] = min(max(float(x[3]), POLE_TOLERANCE), math.pi - POLE_TOLERANCE)
+            sigma = float(x[3])
+            if abs(math.sin(sigma)) < POLE_TOLERANCE:
+                x[3] = sigma + math.copysign(POLE_TOLERANCE, math.cos(sigma))
             with np.errstate(all="ignore"):
                 for k in range(N):
                     x = vpc_step(x, controls[k], self.cfg)
