@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 from pathlib import Path
 
 import pytest
@@ -168,9 +169,28 @@ def test_a_deviation_beyond_the_histogram_reads_as_the_max() -> None:
     """The last bin holds everything from (N_BINS - 1) bins up: its only bound is the largest deviation."""
     lt = LoopTiming(T)
     walls = {k: k * T for k in range(200)}
-    walls[100] += 0.25  # 250 ms late: past the histogram's 100 ms
+    walls[100] += 0.25  # a synthetic trace (one instant 250 ms late, the next on time): past the 100 ms bins
     feed(lt, walls)
     p50, p99, p100 = lt.percentiles_s(50.0, 99.0, 100.0)
     assert p50 == pytest.approx(1 * BIN_S)  # the on-time intervals: bin 0
     assert p99 == p100 == lt.max_s == pytest.approx(0.25, abs=2e-3)
     assert lt.counts[N_BINS - 1] == 2  # the late interval and the one after it
+
+
+def test_percentiles_match_a_sorted_nearest_rank_across_blocks() -> None:
+    """The two-level walk (blocks of BLOCK bins) against the definition, with ranks on block edges."""
+    rng = random.Random(7)
+    for _ in range(200):
+        lt = LoopTiming(T)
+        bins = [rng.choice([rng.randrange(0, 300), rng.randrange(95, 106), rng.randrange(0, N_BINS)])
+                for _ in range(rng.randrange(1, 400))]
+        for i in bins:
+            lt._count(i)
+        lt.intervals, lt.max_s = len(bins), (max(bins) + 0.5) * BIN_S
+        ordered = sorted(bins)
+        qs = [0.0, 1.0, 50.0, 99.0, 100.0, 100.0 * 100 / len(bins), rng.uniform(0.0, 100.0)]
+        for q, got in zip(qs, lt.percentiles_s(*qs), strict=True):
+            rank = min(len(bins), max(1, math.ceil(q * len(bins) / 100.0 - 1e-9)))
+            i = ordered[rank - 1]
+            want = lt.max_s if i == N_BINS - 1 else min((i + 1) * BIN_S, lt.max_s)
+            assert got == pytest.approx(want), (q, rank, i)

@@ -133,4 +133,6 @@ def test_each_incompatible_publisher_is_warned_once_and_forgotten_when_it_leaves
             assert len(warnings) == round_ + 1 and "not heard" in warnings[-1]
             h.probe.destroy_publisher(pub)
             assert h.spin_until(lambda: watch.check()["reference"] == 0, 5.0), round_
-            assert watch._warned == set()  # forgotten: a new one (another gid) is warned about again
+            # forgotten (the only check that catches a set that grows: each round's publisher has a new
+            # gid, so the warning count alone would pass either way)
+            assert watch._warned == set()

@@ -129,9 +129,10 @@ class LoopTiming:
         purpose: a numpy ``cumsum`` of that size releases the GIL, and in a container every release
         lets another thread in before the executor gets it back.
         """
-        if self.intervals == 0:
+        n = self.intervals  # once: the loop's thread may add one meanwhile
+        if n == 0:
             return [math.nan] * len(qs)
-        return [self._percentile(max(1, math.ceil(q * self.intervals / 100.0 - 1e-9))) for q in qs]  # nearest rank
+        return [self._percentile(max(1, math.ceil(q * n / 100.0 - 1e-9))) for q in qs]  # nearest rank
 
     def _percentile(self, rank: int) -> float:
         """Upper edge (s) of the bin holding the ``rank``-th smallest deviation (the max for the last bin)."""
@@ -149,7 +150,8 @@ class LoopTiming:
         return self.max_s
 
     def _count(self, i: int) -> None:
-        """One deviation in bin ``i``."""
+        """One deviation in bin ``i``. The bin before its block, both before ``intervals`` (the caller):
+        a reader on another thread then never finds a block short of what its bins hold."""
         self.counts[i] += 1
         self.blocks[i // BLOCK] += 1
 
