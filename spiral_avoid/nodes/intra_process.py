@@ -93,6 +93,8 @@ class _Topic:
     """(sequence number, message) published on other threads, oldest first; guarded by the bus's lock."""
     dropped: int = 0
     """Oldest messages pushed out of a full ``pending``, as a keep-last DDS reader would."""
+    dropped_logged: int = 0
+    """``dropped`` as of the last warning about it."""
 
 
 class IntraProcess:
@@ -105,7 +107,6 @@ class IntraProcess:
         self._seq = 0
         self._closed = False
         self._logger = guard_node.get_logger()
-        self._dropped_logged: dict[str, int] = {}
         self._deferred: deque[tuple[Node, Callable[[Any], None], Any]] = deque()
         """For a node whose callback was running up the stack when its message came (a cycle)."""
         self._busy: list[Node] = []
@@ -173,8 +174,8 @@ class IntraProcess:
 
     def _report_drops(self) -> None:
         for t in self.topics.values():
-            if t.dropped > self._dropped_logged.get(t.name, 0):
-                self._dropped_logged[t.name] = t.dropped
+            if t.dropped > t.dropped_logged:
+                t.dropped_logged = t.dropped
                 self._logger.warning(
                     f"in-process queue of {t.name} full ({t.depth}): {t.dropped} oldest message(s) dropped so far",
                     throttle_duration_sec=QUEUE_FULL_LOG_PERIOD_S,
