@@ -19,6 +19,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -177,7 +178,7 @@ def test_each_ros_executable_starts_its_node_and_exits_cleanly_on_sigint(install
     lib = install / PKG / "lib" / PKG
     env = {k: v for k, v in os.environ.items() if k not in ("AMENT_PREFIX_PATH", "PYTHONPATH")}
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
-    procs: dict[str, subprocess.Popen[str]] = {}
+    procs: dict[str, subprocess.Popen[bytes]] = {}
     try:
         for name in exes:
             use_sim = "-p use_sim_time:=true " if name != "quadrotor_sim" else ""
@@ -185,9 +186,11 @@ def test_each_ros_executable_starts_its_node_and_exits_cleanly_on_sigint(install
                 f". '{install}/setup.sh' && exec '{lib / name}' {pre.get(name, '')} --ros-args {use_sim}"
                 f"-p diagnostics_period_s:=0.2 {extra.get(name, '')}"
             )
-            procs[name] = subprocess.Popen(
-                ["bash", "-c", cmd], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-            )
+            # output to a file: a pipe no one reads while the nodes come up fills (64 KiB) and blocks a
+            # node's logging, and a node blocked in a write cannot stop
+            with (tmp_path / f"{name}.out").open("wb") as out:
+                procs[name] = subprocess.Popen(["bash", "-c", cmd], cwd=tmp_path, env=env, stdout=out,
+                                               stderr=subprocess.STDOUT)
         with Harness() as h:
             diags = h.collect(topics.DIAGNOSTICS, DiagnosticArray)
             up = h.spin_until(
@@ -199,7 +202,14 @@ def test_each_ros_executable_starts_its_node_and_exits_cleanly_on_sigint(install
         for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-        outputs = {n: p.communicate(timeout=20)[0] for n, p in procs.items()}
+        deadline = time.monotonic() + 20.0
+        for n, p in procs.items():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:  # a stop stuck 10 s has dumped every thread's stack
+                text = (tmp_path / f"{n}.out").read_text(errors="replace")
+                pytest.fail(f"{n} did not stop within 20 s of SIGINT; its output ends:\n{text[-6000:]}")
+        outputs = {n: (tmp_path / f"{n}.out").read_text(errors="replace") for n in procs}
         assert up and not silent and not early, (silent, early, {n: outputs[n][-2000:] for n in silent or early})
         bad = {n: (p.returncode, outputs[n][-1500:]) for n, p in procs.items() if p.returncode != 0}
         assert not bad, bad
@@ -207,7 +217,7 @@ def test_each_ros_executable_starts_its_node_and_exits_cleanly_on_sigint(install
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
-                p.communicate()
+                p.wait()
 
 
 def test_each_installed_node_executable_refuses_a_bad_params_file_in_one_line(install: Path, tmp_path: Path) -> None:
